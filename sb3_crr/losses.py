@@ -40,24 +40,21 @@ def advantage(q_data: th.Tensor, q_samples: th.Tensor, kind: str = "mean") -> th
     return q_data - baseline
 
 
-def kstep_advantage(
-    rewards: th.Tensor, discounts: th.Tensor, q_bootstrap_samples: th.Tensor, q_samples: th.Tensor
-) -> th.Tensor:
+def kstep_return(rewards: th.Tensor, discounts: th.Tensor, q_bootstrap_samples: th.Tensor) -> th.Tensor:
     """
-    K-step advantage of appendix A.3: Σ_{i<k} γ^i r_{t+i} + γ^k mean_j Q(s_{t+k}, ã_j) − mean_j Q(s_t, ã'_j).
+    The K-step estimate of Q(s_t, a_t) in appendix A.3: Σ_{i<k} γ^i r_{t+i} + γ^k mean_j Q(s_{t+k}, ã_j).
+    Passed to :func:`advantage` in place of ``q_data``, it gives the paper's K-step advantage (with ``"mean"``).
 
     :param rewards: ``(B,)`` discounted sum of the k rewards
     :param discounts: ``(B,)`` γ^k, or 0 where the episode terminated within the k steps
     :param q_bootstrap_samples: ``(m, B)`` Q(s_{t+k}, ã_j), ã_j ~ π(·|s_{t+k})
-    :param q_samples: ``(m, B)`` Q(s_t, ã'_j), ã'_j ~ π(·|s_t)
     :return: ``(B,)``
     """
     batch = rewards.shape[0]
     _check("rewards", rewards, (batch,))
     _check("discounts", discounts, (batch,))
     _check("q_bootstrap_samples", q_bootstrap_samples, (q_bootstrap_samples.shape[0], batch))
-    _check("q_samples", q_samples, (q_samples.shape[0], batch))
-    return rewards + discounts * q_bootstrap_samples.mean(dim=0) - q_samples.mean(dim=0)
+    return rewards + discounts * q_bootstrap_samples.mean(dim=0)
 
 
 def filter_weights(adv: th.Tensor, kind: str, beta: float = 1.0, max_weight: float = 20.0) -> th.Tensor:

@@ -1,0 +1,20 @@
+"""sb3-crr: Critic Regularized Regression for Stable-Baselines3."""
+
+from sb3_crr.buffers import OfflineReplayBuffer
+from sb3_crr.crr import CRR
+from sb3_crr.datasets import OfflineDataset
+from sb3_crr.envs import make_env
+from sb3_crr.policies import CnnPolicy, CRRPolicy, MlpPolicy, MultiInputPolicy
+from sb3_crr.version import __version__
+
+__all__ = [
+    "CRR",
+    "CRRPolicy",
+    "CnnPolicy",
+    "MlpPolicy",
+    "MultiInputPolicy",
+    "OfflineDataset",
+    "OfflineReplayBuffer",
+    "__version__",
+    "make_env",
+]

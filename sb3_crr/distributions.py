@@ -1,0 +1,67 @@
+"""A mixture of diagonal Gaussians over actions (paper section 5: the policy head)."""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+import torch.nn.functional as F
+
+
+class GaussianMixture:
+    """
+    Mixture of ``K`` diagonal Gaussians over ``A``-dimensional actions, unsquashed.
+
+    :param logits: ``(B, K)`` unnormalised log mixture weights
+    :param means: ``(B, K, A)``
+    :param stds: ``(B, K, A)`` positive
+    """
+
+    def __init__(self, logits: th.Tensor, means: th.Tensor, stds: th.Tensor) -> None:
+        assert logits.ndim == 2 and means.ndim == 3 and means.shape == stds.shape and means.shape[:2] == logits.shape
+        self.logits = logits
+        self.means = means
+        self.stds = stds
+
+    @property
+    def n_components(self) -> int:
+        return self.logits.shape[1]
+
+    def log_prob(self, actions: th.Tensor) -> th.Tensor:
+        """
+        :param actions: ``(B, A)``, or ``(m, B, A)`` for m actions per state
+        :return: ``(B,)`` (or ``(m, B)``) log-density, summed over action dimensions
+        """
+        if actions.shape[-2:] != (self.means.shape[0], self.means.shape[2]):
+            raise ValueError(f"actions must have shape (..., {self.means.shape[0]}, {self.means.shape[2]}), got {actions.shape}")
+        x = actions.unsqueeze(-2)  # (..., B, 1, A)
+        z = (x - self.means) / self.stds
+        component = (-0.5 * z.pow(2) - self.stds.log() - 0.5 * math.log(2 * math.pi)).sum(dim=-1)  # (..., B, K)
+        return th.logsumexp(F.log_softmax(self.logits, dim=-1) + component, dim=-1)
+
+    def sample(self, n: int) -> th.Tensor:
+        """
+        Draw ``n`` actions per state (no gradient: CRR regresses on dataset actions only).
+
+        :return: ``(n, B, A)``
+        """
+        with th.no_grad():
+            batch, k, dim = self.means.shape
+            index = th.multinomial(F.softmax(self.logits, dim=-1), n, replacement=True).T  # (n, B)
+            gather = index[..., None, None].expand(n, batch, 1, dim)
+            means = self.means.expand(n, batch, k, dim).gather(2, gather).squeeze(2)
+            stds = self.stds.expand(n, batch, k, dim).gather(2, gather).squeeze(2)
+            return means + stds * th.randn_like(means)
+
+    def component_means(self) -> th.Tensor:
+        """:return: ``(K, B, A)`` the components' means: the mixture's actions with its noise off (A.7)."""
+        return self.means.transpose(0, 1)
+
+    def mode(self) -> th.Tensor:
+        """:return: ``(B, A)`` the mean of the most likely component (the deterministic action)."""
+        best = self.logits.argmax(dim=-1)
+        return self.means[th.arange(self.means.shape[0], device=self.means.device), best]
+
+    def entropy_proxy(self) -> th.Tensor:
+        """:return: scalar mean log-std of the components, a cheap summary of the policy's spread for logging."""
+        return self.stds.log().mean()

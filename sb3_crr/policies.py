@@ -1,0 +1,380 @@
+"""CRR's policy: a mixture-of-Gaussians actor, a categorical (or scalar) critic ensemble, and their targets."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel, BasePolicy
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    NatureCNN,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_crr.distributions import GaussianMixture
+from sb3_crr.losses import cwp_probabilities
+from sb3_crr.networks import PAPER, make_body
+
+NetArch = list[int] | str | dict[str, list[int] | str]
+
+
+class ObservationNormalizer(nn.Module):
+    """``(obs - mean) / std`` with statistics computed from the dataset; identity until they are set."""
+
+    def __init__(self, observation_space: spaces.Space) -> None:
+        super().__init__()
+        shape = observation_space.shape if isinstance(observation_space, spaces.Box) else ()
+        self.register_buffer("mean", th.zeros(shape))
+        self.register_buffer("std", th.ones(shape))
+        self.register_buffer("enabled", th.tensor(False))
+
+    def set_statistics(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.mean.copy_(th.as_tensor(mean, dtype=th.float32))
+        self.std.copy_(th.as_tensor(std, dtype=th.float32))
+        self.enabled.fill_(True)
+
+    def forward(self, obs: PyTorchObs) -> PyTorchObs:
+        if isinstance(obs, dict) or not bool(self.enabled):
+            return obs
+        return (obs - self.mean) / self.std
+
+
+class _CRRModel(BaseModel):
+    """A features extractor with the dataset's observation normalisation in front of it."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        features_extractor: BaseFeaturesExtractor,
+        normalize_images: bool = True,
+    ) -> None:
+        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        self.normalizer = ObservationNormalizer(observation_space)
+
+    def features(self, obs: PyTorchObs) -> th.Tensor:
+        return self.extract_features(self.normalizer(obs), self.features_extractor)
+
+
+class MixtureActor(_CRRModel):
+    """
+    π(a|s): a mixture of ``n_components`` diagonal Gaussians, unsquashed (paper section 5).
+
+    :param net_arch: hidden layers, or ``"paper"`` for the LayerNorm residual network
+    :param n_components: mixture components (1: a plain Gaussian)
+    :param init_std: the components' standard deviation at initialisation
+    :param min_std: added to the softplus scale (paper: 1e-4)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        net_arch: list[int] | str,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        n_components: int = 5,
+        init_std: float = 0.5,
+        min_std: float = 1e-4,
+        normalize_images: bool = True,
+    ) -> None:
+        super().__init__(observation_space, action_space, features_extractor, normalize_images)
+        self.action_dim = int(np.prod(action_space.shape))
+        self.n_components = n_components
+        self.min_std = min_std
+        self.body = make_body(features_dim, net_arch, activation_fn, torso_dim=300)
+        hidden = self.body.output_dim
+        self.logits = nn.Linear(hidden, n_components)
+        self.means = nn.Linear(hidden, n_components * self.action_dim)
+        self.scales = nn.Linear(hidden, n_components * self.action_dim)
+        # Small initial weights (paper section 5): the initial policy is broad and centred, its components
+        # distinguished only by their (small, random) mean weights.
+        for layer in (self.logits, self.means, self.scales):
+            nn.init.uniform_(layer.weight, -1e-2, 1e-2)
+            nn.init.zeros_(layer.bias)
+        nn.init.uniform_(self.means.bias, -0.1, 0.1)
+        self.scale_offset = float(np.log(np.expm1(init_std - min_std)))  # softplus(offset) + min_std = init_std
+
+    def forward(self, obs: PyTorchObs) -> GaussianMixture:
+        hidden = self.body(self.features(obs))
+        shape = (-1, self.n_components, self.action_dim)
+        stds = F.softplus(self.scales(hidden).view(shape) + self.scale_offset) + self.min_std
+        return GaussianMixture(self.logits(hidden), self.means(hidden).view(shape), stds)
+
+
+class DistributionalCritic(_CRRModel):
+    """
+    An ensemble of ``n_critics`` critics Z(s, a), each categorical over ``n_atoms`` atoms on [v_min, v_max]
+    (C51; paper section 3 and A.4.2), or scalar Q(s, a) when ``n_atoms == 1``.
+
+    :param net_arch: hidden layers, or ``"paper"``
+    :param n_atoms: atoms of the support (1: a scalar critic)
+    :param v_min: lowest atom
+    :param v_max: highest atom
+    :param n_critics: ensemble size (the target uses the minimum over the ensemble)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        net_arch: list[int] | str,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        n_atoms: int = 21,
+        v_min: float = 0.0,
+        v_max: float = 100.0,
+        n_critics: int = 1,
+        normalize_images: bool = True,
+    ) -> None:
+        super().__init__(observation_space, action_space, features_extractor, normalize_images)
+        if n_atoms < 1 or n_critics < 1:
+            raise ValueError(f"n_atoms and n_critics must be >= 1, got {n_atoms} and {n_critics}")
+        if n_atoms > 1 and not v_max > v_min:
+            raise ValueError(f"the critic's support needs v_max > v_min, got [{v_min}, {v_max}]")
+        self.action_dim = int(np.prod(action_space.shape))
+        self.n_atoms = n_atoms
+        self.n_critics = n_critics
+        self.register_buffer("support", th.linspace(v_min, v_max, n_atoms) if n_atoms > 1 else th.zeros(1))
+        self.q_networks = nn.ModuleList()
+        for _ in range(n_critics):
+            body = make_body(features_dim + self.action_dim, net_arch, activation_fn, torso_dim=400)
+            self.q_networks.append(nn.Sequential(body, nn.Linear(body.output_dim, n_atoms)))
+
+    @property
+    def distributional(self) -> bool:
+        return self.n_atoms > 1
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        :param obs: a batch of ``B`` observations
+        :param actions: ``(B, A)``, or ``(m, B, A)`` for m actions per observation (one batched call)
+        :return: ``(n_critics, B, n_atoms)`` logits, or ``(n_critics, m, B, n_atoms)``
+        """
+        return self.head(self.features(obs), actions)
+
+    def head(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        The critic after its features extractor, so that one extraction serves several action batches.
+
+        :param features: ``(B, F)`` from :meth:`features`
+        :param actions: ``(B, A)`` or ``(m, B, A)``
+        :return: ``(n_critics, B, n_atoms)`` or ``(n_critics, m, B, n_atoms)`` logits
+        """
+        if actions.ndim == 3:
+            features = features.expand(actions.shape[0], *features.shape)
+        inputs = th.cat([features, actions], dim=-1)
+        return th.stack([q_net(inputs) for q_net in self.q_networks])
+
+    def values(self, logits: th.Tensor) -> th.Tensor:
+        """:return: the mean of each distribution: ``logits`` without its last dimension."""
+        if not self.distributional:
+            return logits.squeeze(-1)
+        return (F.softmax(logits, dim=-1) * self.support).sum(dim=-1)
+
+    def q_value(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """:return: ``(B,)`` or ``(m, B)``: Q(s, a), the minimum over the ensemble of the distributions' means."""
+        return self.values(self(obs, actions)).min(dim=0).values
+
+
+class CRRPolicy(BasePolicy):
+    """
+    Actor, critic and their target copies, with one Adam optimiser each for actor and critic.
+
+    :param observation_space: observation space
+    :param action_space: a Box action space
+    :param lr_schedule: learning rate schedule (the same for actor and critic, paper A.4.2)
+    :param net_arch: hidden layers, shared by actor and critic (``[256, 256]`` by default), a dict
+        ``dict(pi=[...], qf=[...])``, or ``"paper"`` for the paper's LayerNorm residual networks
+    :param activation_fn: activation of the MLPs
+    :param n_components: Gaussians in the policy's mixture (paper: 5; 1 gives a plain Gaussian)
+    :param init_std: initial standard deviation of the components
+    :param n_atoms: atoms of the categorical critic (paper: 21; 1 gives a scalar critic trained with MSE)
+    :param v_min: lowest atom (paper: 0)
+    :param v_max: highest atom (paper: 100)
+    :param n_critics: critics in the ensemble; the TD target uses the minimum
+    :param cwp: act with the Critic Weighted Policy (paper section 3.3)
+    :param cwp_beta: temperature of CWP's softmax over Q
+    :param n_action_samples: m, the number of actions CWP samples when acting stochastically
+    :param features_extractor_class: features extractor (actor and critic each get their own)
+    :param features_extractor_kwargs: its keyword arguments
+    :param normalize_images: divide image observations by 255
+    :param optimizer_class: optimiser (Adam)
+    :param optimizer_kwargs: its keyword arguments
+    """
+
+    actor: MixtureActor
+    critic: DistributionalCritic
+    actor_target: MixtureActor
+    critic_target: DistributionalCritic
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: NetArch | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        n_components: int = 5,
+        init_std: float = 0.5,
+        n_atoms: int = 21,
+        v_min: float = 0.0,
+        v_max: float = 100.0,
+        n_critics: int = 1,
+        cwp: bool = False,
+        cwp_beta: float = 1.0,
+        n_action_samples: int = 4,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"CRR needs a continuous (Box) action space, got {action_space}")
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=False,
+            normalize_images=normalize_images,
+        )
+        if net_arch is None:
+            net_arch = [256, 256]
+        if isinstance(net_arch, dict):
+            actor_arch, critic_arch = net_arch["pi"], net_arch["qf"]
+        else:
+            actor_arch = critic_arch = net_arch
+        self.net_arch = net_arch
+        self.activation_fn = activation_fn
+        self.actor_kwargs = dict(net_arch=actor_arch, n_components=n_components, init_std=init_std)
+        self.critic_kwargs = dict(net_arch=critic_arch, n_atoms=n_atoms, v_min=v_min, v_max=v_max, n_critics=n_critics)
+        self.cwp = cwp
+        self.cwp_beta = cwp_beta
+        self.n_action_samples = n_action_samples
+        self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
+        self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.actor = self.make_actor()
+        self.critic = self.make_critic()
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic_target = copy.deepcopy(self.critic)
+        for target in (self.actor_target, self.critic_target):
+            target.set_training_mode(False)
+            target.requires_grad_(False)
+        self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def make_actor(self) -> MixtureActor:
+        extractor = self.make_features_extractor()
+        return MixtureActor(
+            self.observation_space,
+            self.action_space,  # type: ignore[arg-type]
+            extractor,
+            extractor.features_dim,
+            activation_fn=self.activation_fn,
+            normalize_images=self.normalize_images,
+            **self.actor_kwargs,  # type: ignore[arg-type]
+        )
+
+    def make_critic(self) -> DistributionalCritic:
+        extractor = self.make_features_extractor()
+        return DistributionalCritic(
+            self.observation_space,
+            self.action_space,  # type: ignore[arg-type]
+            extractor,
+            extractor.features_dim,
+            activation_fn=self.activation_fn,
+            normalize_images=self.normalize_images,
+            **self.critic_kwargs,  # type: ignore[arg-type]
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            net_arch=self.net_arch,
+            activation_fn=self.activation_fn,
+            n_components=self.actor_kwargs["n_components"],
+            init_std=self.actor_kwargs["init_std"],
+            n_atoms=self.critic_kwargs["n_atoms"],
+            v_min=self.critic_kwargs["v_min"],
+            v_max=self.critic_kwargs["v_max"],
+            n_critics=self.critic_kwargs["n_critics"],
+            cwp=self.cwp,
+            cwp_beta=self.cwp_beta,
+            n_action_samples=self.n_action_samples,
+            lr_schedule=self._dummy_schedule,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+            features_extractor_class=self.features_extractor_class,
+            features_extractor_kwargs=self.features_extractor_kwargs,
+        )
+        return data
+
+    def set_observation_statistics(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Normalise observations by the dataset's statistics in every network (saved with the model)."""
+        for model in (self.actor, self.critic, self.actor_target, self.critic_target):
+            model.normalizer.set_statistics(mean, std)
+
+    def clip_actions(self, actions: th.Tensor) -> th.Tensor:
+        """Clip to the action bounds (paper section 5: the mixture is unsquashed, its samples are clipped)."""
+        return th.maximum(th.minimum(actions, self.action_high), self.action_low)
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        """
+        ``deterministic=True``: noise off (A.7), the mean of the most likely component, or with CWP a choice
+        between the components' means by softmax(Q/β). ``deterministic=False``: a sample of the mixture, or with
+        CWP a choice between ``n_action_samples`` samples by softmax(Q/β) (paper section 3.3).
+        """
+        dist = self.actor(observation)
+        if not self.cwp:
+            return self.clip_actions(dist.mode() if deterministic else dist.sample(1)[0])
+        candidates = self.clip_actions(dist.component_means() if deterministic else dist.sample(self.n_action_samples))
+        q = self.critic.q_value(observation, candidates)  # (m, B)
+        choice = th.multinomial(cwp_probabilities(q, self.cwp_beta), 1).squeeze(1)  # (B,)
+        return candidates[choice, th.arange(candidates.shape[1], device=candidates.device)]
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.actor.set_training_mode(mode)
+        self.critic.set_training_mode(mode)
+        self.training = mode
+
+
+MlpPolicy = CRRPolicy
+
+
+class CnnPolicy(CRRPolicy):
+    """CRRPolicy with a NatureCNN features extractor, for image observations."""
+
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN, **kwargs: Any) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class MultiInputPolicy(CRRPolicy):
+    """CRRPolicy with a CombinedExtractor, for Dict observations (e.g. goal-conditioned tasks)."""
+
+    def __init__(
+        self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor, **kwargs: Any
+    ) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+__all__ = ["CRRPolicy", "CnnPolicy", "MlpPolicy", "MultiInputPolicy", "MixtureActor", "DistributionalCritic", "PAPER"]

@@ -1,0 +1,104 @@
+import math
+
+import pytest
+import torch as th
+
+from sb3_crr import losses
+
+B, M, A, N_ATOMS = 5, 4, 3, 7
+
+
+def test_advantage_mean_and_max_have_batch_shape_and_values():
+    q_data = th.tensor([1.0, 2.0])
+    q_samples = th.tensor([[0.0, 1.0], [2.0, 5.0], [1.0, 0.0]])  # (m=3, B=2)
+    assert th.allclose(losses.advantage(q_data, q_samples, "mean"), th.tensor([0.0, 0.0]))
+    assert th.allclose(losses.advantage(q_data, q_samples, "max"), th.tensor([-1.0, -3.0]))
+
+
+@pytest.mark.parametrize("bad", [th.zeros(B, 1), th.zeros(1, B), th.zeros(B, B)])
+def test_advantage_rejects_broadcastable_shapes(bad):
+    # (B, 1) against (B,) would broadcast to (B, B): the bug of two public CRRs
+    with pytest.raises(ValueError, match="shape"):
+        losses.advantage(bad, th.zeros(M, B), "mean")
+    with pytest.raises(ValueError, match="shape"):
+        losses.advantage(th.zeros(B), bad[None] if bad.ndim == 2 else bad, "mean")
+
+
+def test_filter_weights():
+    adv = th.tensor([-1.0, 0.0, 0.5, 100.0])
+    assert th.equal(losses.filter_weights(adv, "binary"), th.tensor([0.0, 0.0, 1.0, 1.0]))
+    assert th.equal(losses.filter_weights(adv, "bc"), th.ones(4))
+    exp = losses.filter_weights(adv, "exp", beta=0.5, max_weight=20.0)
+    assert th.allclose(exp[:3], th.exp(adv[:3] / 0.5))
+    assert exp[3] == 20.0 and th.isfinite(exp).all()
+    with pytest.raises(ValueError, match="filter"):
+        losses.filter_weights(adv, "unknown")
+
+
+def test_actor_loss_is_weighted_mean_and_checks_shapes():
+    log_prob = th.tensor([-1.0, -2.0, -3.0], requires_grad=True)
+    weights = th.tensor([1.0, 0.0, 2.0])
+    loss = losses.actor_loss(log_prob, weights)
+    assert math.isclose(loss.item(), (1.0 + 6.0) / 3, rel_tol=1e-6)
+    loss.backward()
+    assert th.allclose(log_prob.grad, -weights / 3)
+    with pytest.raises(ValueError, match="shape"):
+        losses.actor_loss(log_prob, weights[:, None])
+
+
+def test_categorical_projection_hand_computed():
+    support = th.tensor([0.0, 1.0, 2.0])
+    next_probs = th.tensor([[0.0, 1.0, 0.0], [0.5, 0.0, 0.5], [0.2, 0.3, 0.5], [0.2, 0.3, 0.5]])
+    rewards = th.tensor([0.5, 0.0, 5.0, 0.25])
+    discounts = th.tensor([1.0, 0.5, 0.9, 0.0])  # the last is terminal
+    target = losses.categorical_projection(next_probs, rewards, discounts, support)
+    expected = th.tensor(
+        [
+            [0.0, 0.5, 0.5],  # 0.5 + 1 = 1.5: half to atom 1, half to atom 2
+            [0.5, 0.5, 0.0],  # 0 → 0, 0.5 * 2 = 1
+            [0.0, 0.0, 1.0],  # clipped to v_max
+            [0.75, 0.25, 0.0],  # terminal: all mass at r = 0.25
+        ]
+    )
+    assert th.allclose(target, expected, atol=1e-6)
+
+
+def test_categorical_projection_preserves_mass_and_mean_inside_support():
+    support = th.linspace(0, 100, 21)
+    next_probs = th.softmax(th.randn(B, 21), dim=-1)
+    rewards = th.rand(B)
+    discounts = th.full((B,), 0.5)
+    target = losses.categorical_projection(next_probs, rewards, discounts, support)
+    assert target.shape == (B, 21)
+    assert th.allclose(target.sum(-1), th.ones(B), atol=1e-5)
+    # the projection keeps the mean when no atom is clipped
+    assert th.allclose((target * support).sum(-1), rewards + 0.5 * (next_probs * support).sum(-1), atol=1e-3)
+    with pytest.raises(ValueError, match="shape"):
+        losses.categorical_projection(next_probs, rewards[:, None], discounts, support)
+
+
+def test_critic_losses():
+    logits = th.randn(B, N_ATOMS, requires_grad=True)
+    target = th.softmax(th.randn(B, N_ATOMS), dim=-1)
+    loss = losses.categorical_critic_loss(logits, target)
+    expected = -(target * th.log_softmax(logits, -1)).sum(-1).mean()
+    assert th.allclose(loss, expected)
+    with pytest.raises(ValueError, match="shape"):
+        losses.categorical_critic_loss(logits, target[:1])
+    with pytest.raises(ValueError, match="shape"):
+        losses.scalar_critic_loss(th.zeros(B), th.zeros(B, 1))
+    assert losses.scalar_critic_loss(th.ones(B), th.zeros(B)).item() == 1.0
+
+
+def test_kstep_return():
+    q_later = th.tensor([[1.0, 2.0], [3.0, 4.0]])
+    result = losses.kstep_return(th.tensor([1.0, 1.0]), th.tensor([0.5, 0.0]), q_later)
+    assert th.allclose(result, th.tensor([1.0 + 0.5 * 2.0, 1.0]))
+
+
+def test_cwp_probabilities_prefer_higher_q():
+    q = th.tensor([[0.0, 5.0], [1.0, 5.0]])  # (m=2, B=2)
+    probs = losses.cwp_probabilities(q, beta=1.0)
+    assert probs.shape == (2, 2)
+    assert th.allclose(probs.sum(-1), th.ones(2))
+    assert probs[0, 1] > probs[0, 0] and th.allclose(probs[1], th.tensor([0.5, 0.5]))
