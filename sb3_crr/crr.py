@@ -225,7 +225,9 @@ class CRR(OffPolicyAlgorithm):
                 "CRR has no dataset to learn from. Pass one: CRR(..., dataset=...), CRR.load(path, dataset=...) "
                 "or model.set_dataset(...)."
             )
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:
             self.train(gradient_steps=1, batch_size=self.batch_size)

@@ -33,7 +33,9 @@ class GaussianMixture:
         :return: ``(B,)`` (or ``(m, B)``) log-density, summed over action dimensions
         """
         if actions.shape[-2:] != (self.means.shape[0], self.means.shape[2]):
-            raise ValueError(f"actions must have shape (..., {self.means.shape[0]}, {self.means.shape[2]}), got {actions.shape}")
+            raise ValueError(
+                f"actions must have shape (..., {self.means.shape[0]}, {self.means.shape[2]}), got {actions.shape}"
+            )
         x = actions.unsqueeze(-2)  # (..., B, 1, A)
         z = (x - self.means) / self.stds
         component = (-0.5 * z.pow(2) - self.stds.log() - 0.5 * math.log(2 * math.pi)).sum(dim=-1)  # (..., B, K)

@@ -92,9 +92,7 @@ def actor_loss(log_prob: th.Tensor, weights: th.Tensor) -> th.Tensor:
     return -(weights.detach() * log_prob).mean()
 
 
-def categorical_projection(
-    next_probs: th.Tensor, rewards: th.Tensor, discounts: th.Tensor, support: th.Tensor
-) -> th.Tensor:
+def categorical_projection(next_probs: th.Tensor, rewards: th.Tensor, discounts: th.Tensor, support: th.Tensor) -> th.Tensor:
     """
     Project the distribution of r + discount · Z(s', a') onto the fixed support (C51's L2 projection).
 

@@ -57,7 +57,9 @@ class _CRRModel(BaseModel):
         features_extractor: BaseFeaturesExtractor,
         normalize_images: bool = True,
     ) -> None:
-        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
         self.normalizer = ObservationNormalizer(observation_space)
 
     def features(self, obs: PyTorchObs) -> th.Tensor:

@@ -15,8 +15,13 @@ def _dataset_with_ids(lengths, terminated):
         rewards += [float(t) for t in range(length)]
         terms += [False] * (length - 1) + [term]
         truncs += [False] * (length - 1) + [not term]
-    return OfflineDataset(np.array(obs, np.float32), np.array(actions, np.float32), np.array(rewards, np.float32),
-                          np.array(terms), np.array(truncs))
+    return OfflineDataset(
+        np.array(obs, np.float32),
+        np.array(actions, np.float32),
+        np.array(rewards, np.float32),
+        np.array(terms),
+        np.array(truncs),
+    )
 
 
 def test_buffer_never_pairs_across_episodes_and_keeps_final_observations():
@@ -80,8 +85,13 @@ def test_buffer_loads_npz(tmp_path):
 
 def test_dict_observations():
     dataset = make_dataset()
-    dict_dataset = OfflineDataset({"a": dataset.observations, "b": dataset.observations[:, :1] * 2}, dataset.actions,
-                                  dataset.rewards, dataset.terminations, dataset.truncations)
+    dict_dataset = OfflineDataset(
+        {"a": dataset.observations, "b": dataset.observations[:, :1] * 2},
+        dataset.actions,
+        dataset.rewards,
+        dataset.terminations,
+        dataset.truncations,
+    )
     samples = OfflineReplayBuffer(dict_dataset).sample(8)
     assert set(samples.observations) == {"a", "b"}
     assert th.allclose(samples.next_observations["b"], samples.next_observations["a"][:, :1] * 2)

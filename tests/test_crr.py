@@ -1,0 +1,154 @@
+import os
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import TINY, BoxEnv, make_dataset
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.logger import configure
+
+from sb3_crr import CRR
+from sb3_crr.datasets import DatasetError
+
+
+def tiny(env, dataset, **kwargs):
+    policy_kwargs = {**TINY, **kwargs.pop("policy_kwargs", {})}
+    return CRR("MlpPolicy", env, dataset=dataset, batch_size=32, seed=0, policy_kwargs=policy_kwargs, **kwargs)
+
+
+def test_learn_never_steps_the_env_and_counts_gradient_steps(env, dataset):
+    model = tiny(env, dataset).learn(50)
+    assert env.n_steps == 0
+    assert model.num_timesteps == 50 and model._n_updates == 50
+
+
+@pytest.mark.parametrize("filter_", ["exp", "binary", "bc"])
+@pytest.mark.parametrize("advantage", ["mean", "max"])
+@pytest.mark.parametrize("critic", [dict(n_atoms=21, v_min=0.0, v_max=50.0), dict(n_atoms=1), dict(n_atoms=11, n_critics=2)])
+def test_every_variant_trains_without_nan(env, dataset, filter_, advantage, critic):
+    model = tiny(env, dataset, filter=filter_, advantage=advantage, policy_kwargs=critic).learn(30)
+    for param in model.policy.parameters():
+        assert th.isfinite(param).all()
+    assert np.isfinite(model.predict(env.observation_space.sample())[0]).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(k_step=5),
+        dict(cwp=True),
+        dict(max_grad_norm=40.0, tau=0.5),
+        dict(normalize_observations=True, reward_scale=0.1),
+        dict(policy_kwargs=dict(n_components=1)),
+    ],
+)
+def test_options_train_without_nan(env, dataset, kwargs):
+    model = tiny(env, dataset, **kwargs).learn(30)
+    for param in model.policy.parameters():
+        assert th.isfinite(param).all()
+
+
+def test_critic_loss_falls(env):
+    dataset = make_dataset(n_episodes=2, length=64)
+    model = tiny(env, dataset, learning_rate=3e-3, policy_kwargs=dict(n_atoms=1))
+    indices = th.arange(64)
+    before = model._train_step(indices)[0].item()
+    for _ in range(200):
+        model._train_step(indices)
+    assert model._train_step(indices)[0].item() < 0.3 * before
+
+
+def test_logger_records_train_metrics(env, dataset, tmp_path):
+    model = tiny(env, dataset)
+    model.set_logger(configure(str(tmp_path), ["csv", "tensorboard"]))
+    model.learn(20, log_interval=10)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for name in ("train/critic_loss", "train/actor_loss", "train/q_mean", "train/weight_mean", "train/weight_nonzero"):
+        assert name in header
+    assert any(name.startswith("events.out.tfevents") for name in os.listdir(tmp_path))
+
+
+def test_eval_and_checkpoint_callbacks_run_inside_learn(env, dataset, tmp_path):
+    model = tiny(env, dataset)
+    eval_callback = EvalCallback(
+        BoxEnv(), eval_freq=10, n_eval_episodes=2, log_path=str(tmp_path), best_model_save_path=str(tmp_path)
+    )
+    checkpoint = CheckpointCallback(save_freq=15, save_path=str(tmp_path / "ckpt"), name_prefix="crr")
+    model.learn(30, callback=[eval_callback, checkpoint], progress_bar=True)
+    results = np.load(tmp_path / "evaluations.npz")
+    assert list(results["timesteps"]) == [10, 20, 30]
+    assert (tmp_path / "best_model.zip").exists()
+    assert sorted(os.listdir(tmp_path / "ckpt")) == ["crr_15_steps.zip", "crr_30_steps.zip"]
+
+
+def test_save_load_gives_identical_predictions(env, dataset, tmp_path):
+    model = tiny(env, dataset, cwp=False, normalize_observations=True).learn(20)
+    obs = np.stack([env.observation_space.sample() for _ in range(8)])
+    action, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "model")
+    loaded = CRR.load(tmp_path / "model", env=None)
+    assert loaded.replay_buffer is None  # loading for prediction allocates no dataset
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], action)
+    assert loaded.filter == model.filter and loaded.policy.critic.n_atoms == 21
+    with pytest.raises(ValueError, match="dataset"):
+        loaded.learn(1)
+    loaded.set_env(BoxEnv())
+    loaded.set_dataset(dataset)
+    loaded.learn(5)
+    again = CRR.load(tmp_path / "model", env=BoxEnv(), dataset=dataset)
+    again.learn(5, reset_num_timesteps=False)
+    assert again.num_timesteps == 25
+
+
+def test_same_seed_gives_identical_parameters(env, dataset):
+    first = tiny(env, dataset).learn(40)
+    second = tiny(BoxEnv(), dataset).learn(40)
+    for a, b in zip(first.policy.state_dict().values(), second.policy.state_dict().values()):
+        assert th.equal(a, b)
+    third = CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=32, seed=1, policy_kwargs=TINY).learn(40)
+    assert not th.equal(first.policy.actor.means.weight, third.policy.actor.means.weight)
+
+
+def test_cwp_picks_the_higher_valued_action(env, dataset):
+    model = tiny(env, dataset, cwp=True, beta=0.01, policy_kwargs=dict(n_components=2))
+    actor, critic = model.policy.actor, model.policy.critic
+    with th.no_grad():
+        # two components with means -0.5 and 0.5, the first more likely; a critic that prefers positive actions
+        actor.means.weight.zero_()
+        actor.means.bias.copy_(th.tensor([-0.5, 0.5]))
+        actor.logits.weight.zero_()
+        actor.logits.bias.copy_(th.tensor([2.0, 0.0]))
+
+    def q_value(obs, actions):  # a fixed critic that prefers positive actions: Q(s, a) = 10 a
+        return 10.0 * actions.squeeze(-1)
+
+    critic.q_value = q_value
+    obs = np.stack([env.observation_space.sample() for _ in range(64)])
+    actions, _ = model.predict(obs, deterministic=True)
+    assert np.allclose(actions, 0.5, atol=1e-5)
+    model.policy.cwp = False
+    actions, _ = model.predict(obs, deterministic=True)  # without CWP: the most likely component's mean
+    assert np.allclose(actions, -0.5, atol=1e-5)
+
+
+def test_stochastic_predict_samples_within_bounds(env, dataset):
+    model = tiny(env, dataset)
+    obs = np.stack([env.observation_space.sample() for _ in range(256)])
+    actions, _ = model.predict(obs, deterministic=False)
+    assert actions.min() >= -1 and actions.max() <= 1 and len(np.unique(actions)) > 100
+
+
+def test_dataset_that_does_not_fit_the_env_is_rejected(dataset):
+    with pytest.raises(DatasetError, match="observations"):
+        CRR("MlpPolicy", BoxEnv(obs_dim=4), dataset=dataset)
+
+
+def test_missing_dataset_error_says_how_to_pass_one():
+    with pytest.raises(ValueError, match="dataset="):
+        CRR("MlpPolicy", BoxEnv())
+
+
+def test_bad_keywords_are_rejected(env, dataset):
+    for kwargs in (dict(filter="softmax"), dict(advantage="median"), dict(tau=0.0), dict(k_step=0)):
+        with pytest.raises(ValueError):
+            CRR("MlpPolicy", env, dataset=dataset, **kwargs)
