@@ -177,7 +177,8 @@ class OfflineDataset:
                     f"observations: the env has Dict observations with keys {sorted(observation_space.spaces)}, "
                     f"the dataset has {have}; load the dataset that was logged on this env."
                 )
-            pairs = [(name, array, observation_space.spaces[key]) for (name, array), key in zip(items, self.observations)]
+            keys = list(self.observations)
+            pairs = [(name, array, observation_space.spaces[key]) for (name, array), key in zip(items, keys, strict=True)]
         else:
             if isinstance(self.observations, dict):
                 raise DatasetError(

@@ -1,0 +1,26 @@
+"""Observation normalisation statistics computed from the dataset (VecNormalize cannot learn them offline)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sb3_crr.datasets.dataset import OfflineDataset
+
+
+def observation_statistics(dataset: OfflineDataset, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray] | tuple[dict, dict]:
+    """
+    Mean and standard deviation of the observations over every row (final observations included), per feature.
+
+    :param dataset: the dataset
+    :param eps: floor of the standard deviation, so that a constant feature normalises to 0 instead of dividing by 0
+    :return: ``(mean, std)`` as float32 arrays of the observation shape; dicts of them for Dict observations
+    """
+
+    def stats(array: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        values = array.astype(np.float64)
+        return values.mean(axis=0).astype(np.float32), np.maximum(values.std(axis=0), eps).astype(np.float32)
+
+    if isinstance(dataset.observations, dict):
+        pairs = {key: stats(value) for key, value in dataset.observations.items()}
+        return {key: pair[0] for key, pair in pairs.items()}, {key: pair[1] for key, pair in pairs.items()}
+    return stats(dataset.observations)
