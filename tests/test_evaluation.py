@@ -1,0 +1,53 @@
+import numpy as np
+import pytest
+from conftest import TINY, BoxEnv
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_crr import CRR
+from sb3_crr.evaluation import PROTOCOLS, SnapshotEvaluation, acting_mode, aggregate_seeds, evaluate, seed_score
+from sb3_crr.presets import PRESETS, preset
+
+
+def test_protocol_best_snapshot_and_seed_arithmetic():
+    # three seeds, snapshots' mean returns made up
+    snapshots = {0: [10.0, 50.0, 30.0], 1: [20.0, 40.0, 45.0], 2: [60.0, 5.0, 5.0]}
+    scores = [seed_score(means) for means in snapshots.values()]
+    assert scores == [50.0, 45.0, 60.0]
+    mean, std = aggregate_seeds(scores)
+    assert mean == pytest.approx(155 / 3)
+    assert std == pytest.approx(np.std([50.0, 45.0, 60.0]))
+    with pytest.raises(ValueError):
+        seed_score([])
+    paper = PROTOCOLS["paper"]
+    assert (paper.snapshot_interval, paper.n_episodes, paper.n_seeds) == (50_000, 300, 3)
+
+
+def test_evaluate_returns_per_episode_results_over_vec_envs(dataset):
+    model = CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0)
+    env = make_vec_env(BoxEnv, n_envs=2, seed=0)
+    result = evaluate(model, env, n_episodes=4, mode="stochastic")
+    assert result.returns.shape == (4,) and (result.lengths == 20).all()
+    for mode in ("deterministic", "cwp", "cwp_stochastic"):
+        assert np.isfinite(evaluate(model, env, n_episodes=2, mode=mode).returns).all()
+    assert model.policy.cwp is False  # the acting mode is restored
+    with pytest.raises(ValueError, match="mode"):
+        with acting_mode(model, "greedy"):
+            pass
+
+
+def test_snapshot_callback_records_the_protocol(dataset):
+    model = CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0)
+    seen = []
+    callback = SnapshotEvaluation(BoxEnv(), snapshot_interval=10, n_episodes=2, on_snapshot=lambda step, r: seen.append(step))
+    model.learn(30, callback=callback)
+    assert seen == [10, 20, 30]
+    assert callback.score == max(result.mean for _, result in callback.snapshots)
+
+
+def test_presets_are_valid_crr_keywords(dataset):
+    assert {"bc", "crr_exp", "crr_binary", "crr_binary_max", "crr_binary_max_nocwp", "crr_binary_max_kstep5"} <= set(PRESETS)
+    for name in PRESETS:
+        model = CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=8, policy_kwargs=TINY, **preset(name))
+        model.learn(2)
+    with pytest.raises(KeyError, match="presets"):
+        preset("crr_softmax")
