@@ -78,9 +78,7 @@ def test_arrays_of_different_lengths_are_an_error_naming_the_field(field):
 def test_observation_rows_not_matching_the_episodes_are_an_error_naming_observations():
     dataset = make_dataset()
     with pytest.raises(DatasetError, match="observations.*rows"):
-        OfflineDataset(
-            dataset.observations[:-1], dataset.actions, dataset.rewards, dataset.terminations, dataset.truncations
-        )
+        OfflineDataset(dataset.observations[:-1], dataset.actions, dataset.rewards, dataset.terminations, dataset.truncations)
 
 
 @pytest.mark.parametrize("field", ["observations", "actions", "rewards"])
@@ -113,9 +111,7 @@ def test_unterminated_last_episode_is_truncated_with_a_warning():
 def test_non_boolean_flags_are_an_error_naming_the_field():
     dataset = make_dataset()
     with pytest.raises(DatasetError, match="terminations.*0/1"):
-        OfflineDataset(
-            dataset.observations, dataset.actions, dataset.rewards, dataset.terminations * 2.5, dataset.truncations
-        )
+        OfflineDataset(dataset.observations, dataset.actions, dataset.rewards, dataset.terminations * 2.5, dataset.truncations)
 
 
 def test_observation_shape_not_matching_the_env_is_an_error_naming_observations():

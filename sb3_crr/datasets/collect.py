@@ -8,6 +8,7 @@ saved SB3 model at several noise levels.
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.metadata
 import os
 import pathlib
@@ -52,10 +53,10 @@ def return_statistics(dataset: OfflineDataset) -> dict[str, float]:
     }
 
 
-def _make_env(env_id: str, seed: int) -> gym.Env:
+def _make_env(env_id: str, seed: int, env_kwargs: dict[str, Any] | None) -> gym.Env:
     from sb3_crr.envs import make_env
 
-    env = make_env(env_id)
+    env = make_env(env_id, **(env_kwargs or {}))
     env.reset(seed=seed)
     env.action_space.seed(seed)
     return env
@@ -70,6 +71,7 @@ def collect_replay(
     hyperparams: dict[str, Any] | None = None,
     progress_bar: bool = True,
     verbose: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[OfflineDataset, OffPolicyAlgorithm]:
     """
     Train a behaviour agent online for ``steps`` env steps and return its whole replay as a dataset.
@@ -87,17 +89,18 @@ def collect_replay(
     :param hyperparams: keyword arguments of the algorithm (``learning_rate``, ``policy_kwargs``, ...)
     :param progress_bar: show SB3's progress bar
     :param verbose: SB3 verbosity
+    :param env_kwargs: keyword arguments of ``make_env`` (e.g. ``max_episode_steps``)
     :return: the dataset (with its card in ``metadata``) and the trained agent
     """
     if algo not in BEHAVIOUR_ALGOS:
         raise ValueError(f"algo: {algo!r} is not a behaviour algorithm; choose one of {sorted(BEHAVIOUR_ALGOS)}.")
     if steps < 1:
         raise ValueError(f"steps: {steps} must be at least 1.")
-    hyperparams = dict(hyperparams or {})
+    hyperparams = copy.deepcopy(dict(hyperparams or {}))  # SB3 writes into policy_kwargs
     for fixed in ("buffer_size", "optimize_memory_usage", "replay_buffer_kwargs"):
         if fixed in hyperparams:
             raise ValueError(f"hyperparams: {fixed!r} is set by collect_replay (it must keep every step); remove it.")
-    env = _make_env(env_id, seed)
+    env = _make_env(env_id, seed, env_kwargs)
     assert isinstance(env.action_space, spaces.Box)
     noise = None
     if action_noise > 0:
@@ -120,6 +123,7 @@ def collect_replay(
     dataset = from_replay_buffer(model.replay_buffer)
     dataset.metadata = {
         "env_id": env_id,
+        "env_kwargs": _jsonable(env_kwargs or {}),
         "generation": "replay of a behaviour agent trained online (RL Unplugged style)",
         "behaviour_algo": algo,
         "behaviour_hyperparams": _jsonable(
@@ -156,6 +160,7 @@ def rollout_policy(
     seed: int = 0,
     deterministic: bool = True,
     progress_bar: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> OfflineDataset:
     """
     Roll out a saved SB3 model, with Gaussian action noise, to make medium or expert datasets.
@@ -171,12 +176,13 @@ def rollout_policy(
     :param seed: seed of the env and the noise
     :param deterministic: use the model's deterministic action before adding noise
     :param progress_bar: show a tqdm progress bar
+    :param env_kwargs: keyword arguments of ``make_env`` (e.g. ``max_episode_steps``)
     :return: the dataset with its card in ``metadata``
     """
     if not noise_levels:
         raise ValueError("noise_levels: give at least one noise level (0.0 for the policy as it is).")
     model = _load_model(policy) if not isinstance(policy, BaseAlgorithm) else policy
-    env = _make_env(env_id, seed)
+    env = _make_env(env_id, seed, env_kwargs)
     assert isinstance(env.action_space, spaces.Box), "rollout_policy adds Gaussian noise: it needs a Box action space"
     low, high = env.action_space.low, env.action_space.high
     rng = np.random.default_rng(seed)
@@ -219,6 +225,7 @@ def rollout_policy(
     )
     dataset.metadata = {
         "env_id": env_id,
+        "env_kwargs": _jsonable(env_kwargs or {}),
         "generation": "rollouts of a saved SB3 model with Gaussian action noise",
         "behaviour_algo": type(model).__name__,
         "behaviour_policy": str(policy) if not isinstance(policy, BaseAlgorithm) else "in-memory model",

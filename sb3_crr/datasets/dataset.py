@@ -279,8 +279,13 @@ class OfflineDataset:
         return cls(merged, actions, rewards, terminations, truncations, **kwargs)
 
     # ------------------------------------------------------------------ persistence
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the dataset to one ``.npz`` file (our own format, read back by :meth:`load`)."""
+    def save(self, path: str | os.PathLike, compress: bool = True) -> None:
+        """
+        Write the dataset to one ``.npz`` file (our own format, read back by :meth:`load`).
+
+        :param path: the output file
+        :param compress: zip-deflate the arrays (smaller file; ``False`` loads several times faster)
+        """
         arrays: dict[str, np.ndarray] = {}
         if isinstance(self.observations, dict):
             for key, value in self.observations.items():
@@ -296,7 +301,7 @@ class OfflineDataset:
             "action_space": _space_to_json(self.action_space),
         }
         arrays["__sb3_crr__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-        np.savez_compressed(path, **arrays)
+        (np.savez_compressed if compress else np.savez)(path, **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> OfflineDataset:

@@ -158,7 +158,8 @@ def write_minari(
             )
         )
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=r"`(code_permalink|author|author_email|eval_env|algorithm_name)` is set to None")
+        nags = r"`(code_permalink|author|author_email|eval_env|algorithm_name)` is set to None"  # Minari's reminders
+        warnings.filterwarnings("ignore", message=nags)
         warnings.filterwarnings("ignore", message=r"env_spec is None")
         return minari.create_dataset_from_buffers(
             dataset_id,

@@ -40,11 +40,12 @@ def read_npz(path: str | os.PathLike) -> OfflineDataset:
     return OfflineDataset.load(path)
 
 
-def write_npz(dataset: OfflineDataset, path: str | os.PathLike) -> None:
+def write_npz(dataset: OfflineDataset, path: str | os.PathLike, compress: bool = True) -> None:
     """
-    Write the dataset as one compressed ``.npz`` (our own format, with spaces and metadata).
+    Write the dataset as one ``.npz`` (our own format, with spaces and metadata).
 
     :param dataset: the dataset
     :param path: the output file
+    :param compress: zip-deflate the arrays
     """
-    dataset.save(path)
+    dataset.save(path, compress=compress)
