@@ -227,3 +227,16 @@ def test_random_episode_layouts_survive_from_transitions_and_save_load(layout, d
             np.testing.assert_array_equal(other.observations, dataset.observations)
     assert loaded.metadata == dataset.metadata
     assert loaded.action_space == dataset.action_space
+
+
+def test_from_transitions_splits_an_episode_whose_next_observation_jumps_with_a_warning():
+    dataset = make_dataset((6,), (True,))
+    rows = dataset.observation_rows()
+    observations, next_observations = dataset.observations[rows], dataset.observations[rows + 1].copy()
+    next_observations[2] += 1.0  # step 2 does not lead to step 3
+    with pytest.warns(UserWarning, match="next_observations: at 1 step"):
+        split = OfflineDataset.from_transitions(
+            observations, dataset.actions, dataset.rewards, next_observations, dataset.terminations, dataset.truncations
+        )
+    np.testing.assert_array_equal(split.episode_lengths, [3, 3])
+    np.testing.assert_array_equal(split.episode_terminated, [False, True])

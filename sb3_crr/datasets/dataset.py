@@ -251,6 +251,13 @@ class OfflineDataset:
         if n > 1:
             chained = equal_rows(rows(next_observations, np.arange(n - 1)), rows(observations, np.arange(1, n)))
             broken = ~ends[:-1] & ~chained
+            if broken.any():
+                warnings.warn(
+                    f"next_observations: at {int(broken.sum())} step(s) (first at {int(np.flatnonzero(broken)[0])}) the "
+                    "next observation is not the following step's observation, yet no episode ends there; the episode "
+                    "is split there and the earlier part marked truncated. Set terminations/truncations at those steps.",
+                    stacklevel=2,
+                )
             truncations[:-1] |= broken
             ends = terminations | truncations
         if not ends[-1]:
