@@ -1,0 +1,195 @@
+# CRR hyperparameters in rl-zoo's format, one entry per task of the paper's table 5 (Wang et al. 2020).
+#   python -m sb3_crr.zoo train --algo crr --env dm_control/cartpole-swingup-v0 -conf zoo_hyperparams/crr.yml
+# Each entry is the CRR variant that won its row of table 5 (CRR columns; the CWP columns act with
+# cwp: true): binary / binary max on the easy tasks, exp on the hard ones (cheetah run, manipulator
+# insert peg, humanoid run). "binary" is filter: binary + advantage: mean, "binary max" is filter: binary
+# + advantage: max, "exp" is filter: exp + advantage: mean (paper table 1).
+# Paper settings (appendix A.4.2 and DeepMind's reference code): Adam 1e-4 for actor and critic, batch 1024,
+# m = 4 action samples, beta = 1, targets copied every 100 steps, gradient norm clipped at 40,
+# 21 atoms on [0, 100] (policy_kwargs n_atoms / v_min / v_max), the LayerNorm residual networks
+# (net_arch: "paper") and a 5-component Gaussian mixture policy.
+# n_timesteps counts gradient steps (CRR never steps the env); the paper does not state its number of
+# learner steps (it evaluates a snapshot every 50,000): 1e6 is our budget. Pass --eval-freq 50000.
+# dataset: a .npz / .hdf5 / .pkl path, a Minari dataset directory or id, or the id of a dataset embedded
+# in sb3_crr (dm_control/cartpole-swingup-v0 only); --dataset on the command line overrides it. The
+# RL Unplugged datasets of the paper are not bundled: make one with
+#   python -m sb3_crr collect --env dm_control/walker-walk-v0 --out datasets/walker-walk.npz
+# env_wrapper flattens dm-control's Dict float64 observations into one float32 vector.
+
+# Any other env: binary max with the paper's settings; give it a dataset with --dataset.
+default:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: max
+  cwp: true
+
+# table 5: binary 860 (binary max 858)
+dm_control/cartpole-swingup-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: mean
+  cwp: true
+  dataset: dm_control/cartpole-swingup-v0
+
+# table 5: binary max 833
+dm_control/finger-turn_hard-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: max
+  cwp: true
+  dataset: datasets/finger-turn_hard.npz
+
+# table 5: binary max 929 (D4PG 929)
+dm_control/walker-stand-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: max
+  cwp: true
+  dataset: datasets/walker-stand.npz
+
+# table 5: binary max 951
+dm_control/walker-walk-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: max
+  cwp: true
+  dataset: datasets/walker-walk.npz
+
+# table 5: exp 577
+dm_control/cheetah-run-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: exp
+  advantage: mean
+  cwp: true
+  dataset: datasets/cheetah-run.npz
+
+# table 5: binary max no-CWP 599 (binary max 596)
+dm_control/fish-swim-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: max
+  cwp: false
+  dataset: datasets/fish-swim.npz
+
+# table 5: binary 654
+dm_control/manipulator-insert_ball-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: binary
+  advantage: mean
+  cwp: true
+  dataset: datasets/manipulator-insert_ball.npz
+
+# table 5: exp 387
+dm_control/manipulator-insert_peg-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: exp
+  advantage: mean
+  cwp: true
+  dataset: datasets/manipulator-insert_peg.npz
+
+# table 5: exp 586 (exp no-CWP 586)
+dm_control/humanoid-run-v0:
+  policy: MlpPolicy
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-4
+  batch_size: 1024
+  gamma: 0.99
+  beta: 1.0
+  n_action_samples: 4
+  target_update_interval: 100
+  max_grad_norm: 40.0
+  env_wrapper: sb3_crr.envs.Float32FlatObservation
+  policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
+  filter: exp
+  advantage: mean
+  cwp: true
+  dataset: datasets/humanoid-run.npz
