@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Any, ClassVar, TypeVar
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
 from sb3_crr import losses
@@ -171,7 +174,7 @@ class CRR(OffPolicyAlgorithm):
             self._set_observation_statistics()
 
     def _build_buffer(self, dataset: Any) -> None:
-        dataset = _load(dataset)
+        dataset = _channels_first(_load(dataset), self.observation_space)
         assert self.observation_space is not None and self.action_space is not None
         dataset.check_spaces(self.observation_space, self.action_space)
         self.replay_buffer = OfflineReplayBuffer(dataset, device=self.device, gamma=self.gamma)
@@ -353,6 +356,28 @@ def _env_id_of(env: Any) -> str | None:
     except (AttributeError, IndexError):
         return None
     return getattr(spec, "id", None)
+
+
+def _channels_first(dataset: OfflineDataset, observation_space: spaces.Space) -> OfflineDataset:
+    """
+    SB3 wraps image envs in ``VecTransposeImage`` (HWC → CHW); give channel-last image data the same layout, once.
+    """
+
+    def transpose(array: np.ndarray, space: spaces.Space) -> np.ndarray:
+        if is_image_space(space, check_channels=True) and array.shape[1:] == (*space.shape[1:], space.shape[0]):
+            return np.ascontiguousarray(np.moveaxis(array, -1, 1))
+        return array
+
+    observations = dataset.observations
+    if isinstance(observations, dict) and isinstance(observation_space, spaces.Dict):
+        changed = {key: transpose(value, observation_space[key]) for key, value in observations.items()}
+    elif isinstance(observations, np.ndarray):
+        changed = transpose(observations, observation_space)
+    else:
+        return dataset
+    if changed is observations or (isinstance(changed, dict) and all(changed[k] is observations[k] for k in changed)):
+        return dataset
+    return dataclasses.replace(dataset, observations=changed, observation_space=observation_space)
 
 
 def _load(dataset: Any) -> OfflineDataset:

@@ -361,6 +361,9 @@ def _infer_space(data: ObsArray) -> spaces.Space:
         return spaces.Dict({key: _infer_space(value) for key, value in data.items()})
     if np.issubdtype(data.dtype, np.integer) and data.ndim == 1:
         return spaces.Discrete(int(data.max()) + 1)
+    if np.issubdtype(data.dtype, np.integer):  # e.g. uint8 images: the dtype's own range
+        info = np.iinfo(data.dtype)
+        return spaces.Box(info.min, info.max, shape=data.shape[1:], dtype=data.dtype)
     return spaces.Box(-np.inf, np.inf, shape=data.shape[1:], dtype=data.dtype)
 
 

@@ -1,0 +1,86 @@
+import gymnasium as gym
+import numpy as np
+import torch as th
+from conftest import TINY, make_dataset
+
+from sb3_crr import CRR, OfflineDataset, make_env
+from sb3_crr.networks import PaperNetwork
+
+
+class DictEnv(gym.Env):
+    """Goal-conditioned style Dict observations, as gymnasium-robotics' Fetch tasks have."""
+
+    observation_space = gym.spaces.Dict(
+        {
+            "observation": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
+            "desired_goal": gym.spaces.Box(-np.inf, np.inf, (2,), np.float32),
+        }
+    )
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, True, {}
+
+
+class ImageEnv(gym.Env):
+    observation_space = gym.spaces.Box(0, 255, (36, 36, 3), np.uint8)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, True, {}
+
+
+def test_multi_input_policy_trains_on_dict_observations():
+    base = make_dataset(action_dim=2)
+    observations = {"observation": base.observations, "desired_goal": base.observations[:, :2].copy()}
+    dataset = OfflineDataset(observations, base.actions, base.rewards, base.terminations, base.truncations)
+    model = CRR("MultiInputPolicy", DictEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0).learn(10)
+    action, _ = model.predict(DictEnv.observation_space.sample())
+    assert action.shape == (2,)
+
+
+def test_cnn_policy_trains_on_images():
+    rng = np.random.default_rng(0)
+    n_episodes, length = 2, 10
+    images = rng.integers(0, 256, (n_episodes * (length + 1), 36, 36, 3), dtype=np.uint8)
+    actions = rng.uniform(-1, 1, (n_episodes * length, 1)).astype(np.float32)
+    ends = np.zeros(n_episodes * length, bool)
+    ends[length - 1 :: length] = True
+    dataset = OfflineDataset(images, actions, rng.uniform(size=n_episodes * length), np.zeros_like(ends), ends)
+    model = CRR("CnnPolicy", ImageEnv(), dataset=dataset, batch_size=8, policy_kwargs=dict(net_arch=[16]), seed=0)
+    assert model.replay_buffer.observations.dtype == th.uint8  # images stay bytes in the buffer
+    model.learn(3)
+    assert model.predict(ImageEnv.observation_space.sample())[0].shape == (1,)
+
+
+def test_paper_networks_build_and_train():
+    network = PaperNetwork(5)
+    assert network(th.zeros(2, 5)).shape == (2, 1024)
+    assert sum(isinstance(m, th.nn.LayerNorm) for m in network.modules()) == 5  # torso + 4 residual blocks
+    model = CRR(
+        "MlpPolicy", make_env("Pendulum-v1"), dataset=_pendulum_dataset(), batch_size=4, policy_kwargs=dict(net_arch="paper")
+    )
+    model.learn(2)
+
+
+def _pendulum_dataset() -> OfflineDataset:
+    dataset = make_dataset(n_episodes=2, length=10, obs_dim=3, action_dim=1)
+    return dataset
+
+
+def test_make_env_gives_flat_float32_dm_control_observations():
+    env = make_env("dm_control/cartpole-swingup-v0")
+    assert isinstance(env.observation_space, gym.spaces.Box) and env.observation_space.dtype == np.float32
+    assert env.observation_space.shape == (5,)
+    obs, _ = env.reset(seed=0)
+    assert obs.dtype == np.float32 and obs.shape == (5,)
+    obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+    assert obs.dtype == np.float32 and np.isfinite(reward)
