@@ -44,6 +44,7 @@ def test_collect_replay_refuses_to_let_the_buffer_forget_steps():
 def test_rollout_policy_runs_whole_episodes_per_noise_level(tmp_path):
     _, model = collect_replay(ENV_ID, 60, hyperparams=TINY, progress_bar=False, env_kwargs=SHORT)
     model.save(tmp_path / "behaviour.zip")
+    assert load_dataset(model).n_transitions == 60  # an off-policy model's replay is a dataset in one line
     dataset = rollout_policy(tmp_path / "behaviour.zip", ENV_ID, 60, (0.0, 0.5), seed=2, progress_bar=False, env_kwargs=SHORT)
     assert dataset.n_transitions == 80 and dataset.n_episodes == 2  # 30 steps per level, rounded up to an episode
     assert dataset.metadata["noise_levels"] == [0.0, 0.5] and dataset.metadata["behaviour_algo"] == "SAC"

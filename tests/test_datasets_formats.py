@@ -265,6 +265,7 @@ def test_a_save_replay_buffer_file_loads_in_one_line(tmp_path):
     fill_buffer(buffer, 12, episode_length=5)
     save_to_pkl(tmp_path / "replay.pkl", buffer)
     assert_same(from_replay_buffer(buffer), load_dataset(tmp_path / "replay.pkl"))
+    assert_same(from_replay_buffer(buffer), load_dataset(buffer))
 
 
 def test_a_damaged_replay_buffer_file_is_an_error_naming_the_file(tmp_path):
