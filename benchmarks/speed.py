@@ -1,0 +1,366 @@
+"""
+Gradient steps per second of CRR's train step, side by side (issue 5).
+
+Configurations, all on one synthetic dataset (100 episodes of 1000 steps, obs dim 17, action dim 6, like
+cheetah-run), 256x256 networks, the same batch size, m = 4 advantage samples, one target sample, two Adam steps
+and a hard target copy every 100 steps:
+
+- ``sb3_crr``: CRR with a Gaussian policy and a scalar critic (``n_components=1, n_atoms=1``), filter exp,
+  advantage mean: the like-for-like configuration;
+- ``d3rlpy``: d3rlpy's CRR with its default networks and ``batch_size`` set to ours, timed on its ``update`` calls
+  with batches sampled beforehand from its own replay buffer (``d3rlpy+sample`` adds its sampling, as ``fit`` does);
+- ``plain``: a plain PyTorch loop written below doing the same work: the practical limit of eager PyTorch;
+- ``sb3_crr paper heads``: ``n_components=5, n_atoms=21``;
+- ``sb3_crr compiled`` (with ``--compile``): the like-for-like configuration with ``compile_step=True``.
+
+Configurations are timed in interleaved rounds (the order rotates each round) so that load from other processes
+hits all of them alike; the table gives the median steps/s over the rounds and ratios of medians from the same run.
+
+    python benchmarks/speed.py                    # CPU, 2 threads, batch 256 and 1024, writes results/speed.md
+    python benchmarks/speed.py --append           # a second run, appended to the same file
+    python benchmarks/speed.py --device cuda      # on a GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import os
+import platform
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import configure
+from torch import nn
+
+from sb3_crr import CRR, OfflineDataset, OfflineReplayBuffer
+
+OBS_DIM, ACTION_DIM = 17, 6
+GAMMA, BETA, MAX_WEIGHT, N_SAMPLES, TARGET_INTERVAL, LR = 0.99, 1.0, 20.0, 4, 100, 1e-4
+LIKE_FOR_LIKE = dict(n_components=1, n_atoms=1, net_arch=[256, 256])
+PAPER_HEADS = dict(n_components=5, n_atoms=21, net_arch=[256, 256])
+RESULTS = Path(__file__).parent / "results" / "speed.md"
+
+Runner = Callable[[int], None]  # runs n gradient steps
+
+
+def make_dataset(n_episodes: int = 100, length: int = 1000, seed: int = 0) -> OfflineDataset:
+    """Random episodes, truncated at ``length`` steps (a time limit, like the dm-control suite)."""
+    rng = np.random.default_rng(seed)
+    n = n_episodes * length
+    observations = rng.standard_normal((n_episodes * (length + 1), OBS_DIM)).astype(np.float32)
+    actions = rng.uniform(-1.0, 1.0, (n, ACTION_DIM)).astype(np.float32)
+    rewards = rng.uniform(0.0, 1.0, n).astype(np.float32)
+    terminations = np.zeros(n, bool)
+    truncations = np.zeros(n, bool)
+    truncations[length - 1 :: length] = True
+    return OfflineDataset(observations, actions, rewards, terminations, truncations)
+
+
+class SpacesEnv(gym.Env):
+    """An env with the dataset's spaces only: offline training never steps it."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.zeros(OBS_DIM, np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.zeros(OBS_DIM, np.float32), 0.0, False, True, {}
+
+
+def sync(device: th.device) -> None:
+    if device.type == "cuda":
+        th.cuda.synchronize(device)
+
+
+# ---------------------------------------------------------------------- sb3_crr
+def sb3_crr_runner(
+    dataset: OfflineDataset, batch_size: int, device: th.device, policy_kwargs: dict, **kwargs: object
+) -> Runner:
+    model = CRR(
+        "MlpPolicy",
+        SpacesEnv(),
+        dataset=dataset,
+        batch_size=batch_size,
+        learning_rate=LR,
+        gamma=GAMMA,
+        filter="exp",
+        advantage="mean",
+        beta=BETA,
+        max_weight=MAX_WEIGHT,
+        n_action_samples=N_SAMPLES,
+        target_update_interval=TARGET_INTERVAL,
+        policy_kwargs=dict(policy_kwargs),
+        device=device,
+        seed=0,
+        **kwargs,
+    )
+    model.set_logger(configure(None, []))
+
+    def run(n: int) -> None:
+        model.train(gradient_steps=n, batch_size=batch_size)
+
+    return run
+
+
+# ---------------------------------------------------------------------- d3rlpy
+def d3rlpy_runners(dataset: OfflineDataset, batch_size: int, device: th.device) -> tuple[Runner, Runner]:
+    """d3rlpy's CRR (defaults but ``batch_size``); its ``update`` on pre-sampled batches, and sampling + update."""
+    import d3rlpy
+
+    rows = dataset.observation_rows()  # each episode's observations without its final one: d3rlpy's layout
+    mdp = d3rlpy.dataset.MDPDataset(
+        observations=np.asarray(dataset.observations)[rows],
+        actions=dataset.actions,
+        rewards=dataset.rewards[:, None],
+        terminals=dataset.terminations.astype(np.float32),
+        timeouts=dataset.truncations.astype(np.float32),
+    )
+    d3_device = f"cuda:{device.index or 0}" if device.type == "cuda" else False
+    algo = d3rlpy.algos.CRRConfig(batch_size=batch_size).create(device=d3_device)
+    algo.build_with_dataset(mdp)
+    pool = [mdp.sample_transition_batch(batch_size) for _ in range(64)]
+    counter = [0]
+
+    def update_only(n: int) -> None:
+        for _ in range(n):
+            algo.update(pool[counter[0] % len(pool)])
+            counter[0] += 1
+
+    def sample_and_update(n: int) -> None:
+        for _ in range(n):
+            algo.update(mdp.sample_transition_batch(batch_size))
+
+    return update_only, sample_and_update
+
+
+# ---------------------------------------------------------------------- plain PyTorch
+def mlp(input_dim: int, output_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(input_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, output_dim))
+
+
+def plain_runner(dataset: OfflineDataset, batch_size: int, device: th.device) -> Runner:
+    """
+    CRR (exp filter, mean advantage) as a plain loop: Gaussian policy, scalar critic, m = 4 advantage samples, one
+    target sample, two Adam steps (with the same Adam settings as sb3_crr), target copy every 100 steps.
+    """
+    th.manual_seed(0)
+    rows = dataset.observation_rows()
+    observations = th.as_tensor(np.asarray(dataset.observations), device=device)
+    obs = observations[th.as_tensor(rows, device=device)]
+    next_obs = observations[th.as_tensor(rows + 1, device=device)]
+    actions = th.as_tensor(dataset.actions, device=device)
+    rewards = th.as_tensor(dataset.rewards, device=device)
+    not_done = th.as_tensor(1.0 - dataset.terminations.astype(np.float32), device=device)
+    n = len(rewards)
+
+    actor, critic = mlp(OBS_DIM, 2 * ACTION_DIM).to(device), mlp(OBS_DIM + ACTION_DIM, 1).to(device)
+    actor_target, critic_target = copy.deepcopy(actor).requires_grad_(False), copy.deepcopy(critic).requires_grad_(False)
+    adam = dict(fused=True) if device.type == "cuda" else dict(foreach=True)
+    actor_opt = th.optim.Adam(actor.parameters(), lr=LR, **adam)
+    critic_opt = th.optim.Adam(critic.parameters(), lr=LR, **adam)
+    log_sqrt_2pi = 0.5 * math.log(2 * math.pi)
+
+    def gaussian(net: nn.Module, o: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        mean, scale = net(o).chunk(2, dim=-1)
+        return mean, F.softplus(scale) + 1e-4
+
+    step = [0]
+
+    def run(n_steps: int) -> None:
+        for _ in range(n_steps):
+            idx = th.randint(n, (batch_size,), device=device)
+            o, a, r, nd, o2 = obs[idx], actions[idx], rewards[idx], not_done[idx], next_obs[idx]
+            with th.no_grad():
+                mean2, std2 = gaussian(actor_target, o2)
+                a2 = (mean2 + std2 * th.randn_like(mean2)).clamp(-1.0, 1.0)
+                target = r + GAMMA * nd * critic_target(th.cat([o2, a2], dim=-1)).squeeze(-1)
+            q = critic(th.cat([o, a], dim=-1)).squeeze(-1)
+            critic_loss = F.mse_loss(q, target)
+
+            mean, std = gaussian(actor, o)
+            with th.no_grad():
+                samples = (mean + std * th.randn((N_SAMPLES, *mean.shape), device=device)).clamp(-1.0, 1.0)
+                q_samples = critic(th.cat([o.expand(N_SAMPLES, *o.shape), samples], dim=-1)).squeeze(-1)
+                weights = th.exp((q.detach() - q_samples.mean(dim=0)) / BETA).clamp(max=MAX_WEIGHT)
+            log_prob = (-0.5 * ((a - mean) / std).pow(2) - std.log() - log_sqrt_2pi).sum(dim=-1)
+            actor_loss = -(weights * log_prob).mean()
+
+            critic_opt.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            critic_opt.step()
+            actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_opt.step()
+            step[0] += 1
+            if step[0] % TARGET_INTERVAL == 0:
+                with th.no_grad():
+                    for online, target_net in ((actor, actor_target), (critic, critic_target)):
+                        for p, tp in zip(online.parameters(), target_net.parameters()):
+                            tp.copy_(p)
+
+    return run
+
+
+# ---------------------------------------------------------------------- memory
+def memory_rows(dataset: OfflineDataset) -> list[tuple[str, int, float]]:
+    """Bytes held per transition by ``OfflineReplayBuffer`` and by SB3's ``ReplayBuffer`` for the same dataset."""
+    ours = OfflineReplayBuffer(dataset, device="cpu").nbytes()
+    sb3 = ReplayBuffer(dataset.n_transitions, SpacesEnv.observation_space, SpacesEnv.action_space, device="cpu")
+    arrays = (sb3.observations, sb3.next_observations, sb3.actions, sb3.rewards, sb3.dones, sb3.timeouts)
+    theirs = sum(array.nbytes for array in arrays)
+    n = dataset.n_transitions
+    return [("sb3_crr OfflineReplayBuffer", ours, ours / n), ("SB3 ReplayBuffer", theirs, theirs / n)]
+
+
+# ---------------------------------------------------------------------- timing
+def time_configs(
+    runners: dict[str, Runner], device: th.device, steps: int, rounds: int, warmup: int
+) -> dict[str, list[float]]:
+    """Steps/s of each runner in ``rounds`` interleaved rounds of ``steps`` steps (order rotated every round)."""
+    names = list(runners)
+    for name in names:
+        runners[name](warmup)
+    sync(device)
+    rates: dict[str, list[float]] = {name: [] for name in names}
+    for round_ in range(rounds):
+        for name in names[round_ % len(names) :] + names[: round_ % len(names)]:
+            sync(device)
+            start = time.perf_counter()
+            runners[name](steps)
+            sync(device)
+            rates[name].append(steps / (time.perf_counter() - start))
+        print(f"  round {round_ + 1}/{rounds}: " + ", ".join(f"{n} {r[-1]:.1f}" for n, r in rates.items()), flush=True)
+    return rates
+
+
+def machine() -> str:
+    if th.cuda.is_available() and th.cuda.device_count() > 0:
+        gpu = f", GPU {th.cuda.get_device_name(0)}"
+    else:
+        gpu = ""
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        model = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        model = platform.processor() or "unknown CPU"
+    return f"{model}, {os.cpu_count()} logical CPUs{gpu}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch.set_num_threads (CPU)")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
+    parser.add_argument("--work", type=int, default=4096, help="transitions per round: steps = max(3, work // batch)")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=5, help="steps per configuration before timing")
+    parser.add_argument("--compile", action="store_true", help="also time sb3_crr with compile_step=True")
+    parser.add_argument("--no-d3rlpy", action="store_true", help="skip d3rlpy (a benchmark-only dependency)")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--append", action="store_true", help="append this run to --out instead of replacing it")
+    args = parser.parse_args()
+
+    device = th.device(args.device)
+    th.set_num_threads(args.threads)
+    dataset = make_dataset()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    d3_version = "not installed"
+    if not args.no_d3rlpy:
+        try:
+            import d3rlpy
+
+            d3_version = d3rlpy.__version__
+        except ImportError:
+            print("d3rlpy is not installed (pip install d3rlpy); skipping it", file=sys.stderr)
+            args.no_d3rlpy = True
+
+    tables = []
+    for batch_size in args.batch_sizes:
+        steps = max(3, args.work // batch_size)
+        print(f"batch {batch_size}: {args.rounds} rounds of {steps} steps", flush=True)
+        runners: dict[str, Runner] = {"sb3_crr": sb3_crr_runner(dataset, batch_size, device, LIKE_FOR_LIKE)}
+        if not args.no_d3rlpy:
+            runners["d3rlpy"], runners["d3rlpy+sample"] = d3rlpy_runners(dataset, batch_size, device)
+        runners["plain"] = plain_runner(dataset, batch_size, device)
+        runners["sb3_crr paper heads"] = sb3_crr_runner(dataset, batch_size, device, PAPER_HEADS)
+        if args.compile:
+            runners["sb3_crr compiled"] = sb3_crr_runner(dataset, batch_size, device, LIKE_FOR_LIKE, compile_step=True)
+        rates = time_configs(runners, device, steps, args.rounds, args.warmup)
+        tables.append(format_table(batch_size, steps, rates))
+        print(tables[-1], flush=True)
+
+    command = " ".join(["python", "benchmarks/speed.py", *map(shlex.quote, sys.argv[1:])])
+    threads = f", {args.threads} torch threads" if device.type == "cpu" else ""
+    section = [
+        f"## Run: `{command}`",
+        "",
+        f"- machine: {machine()}; device {device}{threads}; 1-minute load average at start {load:.2f}",
+        f"- torch {th.__version__}, d3rlpy {d3_version}, Python {platform.python_version()}",
+        f"- median steps/s over {args.rounds} interleaved rounds (min-max in brackets); ratio = sb3_crr / other",
+        "",
+        *tables,
+        format_memory(memory_rows(dataset), dataset),
+    ]
+    text = "\n".join(section) + "\n"
+    print(text)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.append and args.out.exists():
+        with args.out.open("a") as file:
+            file.write("\n" + text)
+    else:
+        args.out.write_text(HEADER + "\n" + text)
+    print(f"written to {args.out}")
+
+
+HEADER = """# CRR train-step speed
+
+Written by `benchmarks/speed.py` (see its docstring for what each configuration does). Targets of issue 5:
+like-for-like sb3_crr >= 1.5x d3rlpy and >= 0.95x the plain PyTorch loop; paper heads <= 1.25x the cost of
+like-for-like (ratio sb3_crr / paper heads <= 1.25); memory per transition <= 0.55x SB3's ReplayBuffer.
+"""
+
+
+def format_table(batch_size: int, steps: int, rates: dict[str, list[float]]) -> str:
+    median = {name: statistics.median(values) for name, values in rates.items()}
+    ours = median["sb3_crr"]
+    lines = [
+        f"### batch {batch_size} ({steps} steps per round)",
+        "",
+        "| configuration | steps/s | sb3_crr / this |",
+        "|---|---:|---:|",
+    ]
+    for name, values in rates.items():
+        ratio = "" if name == "sb3_crr" else f"{ours / median[name]:.2f}x"
+        lines.append(f"| {name} | {median[name]:.1f} ({min(values):.1f}-{max(values):.1f}) | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def format_memory(rows: list[tuple[str, int, float]], dataset: OfflineDataset) -> str:
+    lines = [
+        f"### memory ({dataset.n_transitions} transitions in {dataset.n_episodes} episodes)",
+        "",
+        "| buffer | bytes | bytes per transition | / SB3 |",
+        "|---|---:|---:|---:|",
+    ]
+    sb3 = rows[-1][2]
+    lines += [f"| {name} | {total} | {per:.2f} | {per / sb3:.3f}x |" for name, total, per in rows]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
