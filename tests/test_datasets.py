@@ -15,6 +15,7 @@ from sb3_crr.datasets import (
     implied_support,
     load_dataset,
     observation_statistics,
+    scale_rewards,
 )
 
 
@@ -191,6 +192,15 @@ def test_observation_statistics_of_dict_observations_are_per_key():
     assert set(mean) == set(std) == {"position", "goal"} and mean["goal"].shape == (2,)
 
 
+def test_scale_rewards_records_the_transform_and_leaves_the_original_alone():
+    dataset = make_dataset()
+    scaled = scale_rewards(scale_rewards(dataset, 2.0, 1.0), 0.5)
+    np.testing.assert_allclose(scaled.rewards, dataset.rewards + 0.5, rtol=1e-6)
+    assert scaled.metadata["reward_transform"] == {"scale": 1.0, "shift": 0.5} and "reward_transform" not in dataset.metadata
+    with pytest.raises(ValueError, match="scale"):
+        scale_rewards(dataset, -1.0)
+
+
 # ---------------------------------------------------------------------------------------------- property
 layouts = st.lists(st.tuples(st.integers(1, 6), st.booleans()), min_size=1, max_size=8)
 
@@ -240,3 +250,20 @@ def test_from_transitions_splits_an_episode_whose_next_observation_jumps_with_a_
         )
     np.testing.assert_array_equal(split.episode_lengths, [3, 3])
     np.testing.assert_array_equal(split.episode_terminated, [False, True])
+
+
+def test_observations_outside_finite_env_bounds_are_an_error_naming_observations():
+    dataset = make_dataset()
+    dataset.observations[5, 2] = 7.0
+    with pytest.raises(DatasetError, match="observations: 1 rows .*row 5.* outside the env's observation bounds"):
+        dataset.check_spaces(spaces.Box(-5, 5, (3,), np.float32), dataset.action_space)
+
+
+def test_discrete_actions_outside_the_env_are_an_error_naming_actions():
+    dataset = make_dataset()
+    discrete = OfflineDataset(
+        dataset.observations, np.arange(10) % 4, dataset.rewards, dataset.terminations, dataset.truncations
+    )
+    discrete.check_spaces(dataset.observation_space, spaces.Discrete(4))
+    with pytest.raises(DatasetError, match=r"actions: .*Discrete\(3\).*\[0, 2\]"):
+        discrete.check_spaces(dataset.observation_space, spaces.Discrete(3))

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 
 import h5py
 import numpy as np
 import pytest
 from gymnasium import spaces
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
 from sb3_crr.datasets import (
@@ -253,6 +256,33 @@ def test_a_dict_replay_buffer_becomes_a_dict_dataset():
     np.testing.assert_array_equal(dataset.observations["a"][:, 0], [0, 1, 2, 3, 4, 4, 5, 6, 7])
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    n_envs=st.integers(1, 3),
+    buffer_size=st.integers(2, 30),
+    n_steps=st.integers(1, 45),
+    episode_length=st.integers(1, 7),
+    terminal_every=st.integers(0, 3),
+)
+def test_any_replay_buffer_becomes_the_last_steps_of_each_env_in_order(
+    n_envs, buffer_size, n_steps, episode_length, terminal_every
+):
+    buffer = ReplayBuffer(buffer_size, OBS_SPACE, ACT_SPACE, n_envs=n_envs, handle_timeout_termination=True)
+    truth = fill_buffer(buffer, n_steps, episode_length, terminal_every)
+    dataset = from_replay_buffer(buffer)
+    kept = min(n_steps, buffer.buffer_size)  # SB3 splits buffer_size between the envs
+    expected = [step for env in range(n_envs) for step in [s for s in truth if s[0] == env][-kept:]]
+    assert dataset.n_transitions == len(expected)
+    rows = dataset.observation_rows()
+    np.testing.assert_array_equal(dataset.observations[rows], [step[1] for step in expected])
+    np.testing.assert_array_equal(dataset.observations[rows + 1], [step[4] for step in expected])
+    np.testing.assert_array_equal(dataset.terminations, [step[5] for step in expected])
+    stream_ends = np.arange(1, n_envs + 1) * kept - 1
+    truncations = np.array([step[6] for step in expected])
+    truncations[stream_ends] |= ~dataset.terminations[stream_ends]
+    np.testing.assert_array_equal(dataset.truncations, truncations)
+
+
 def test_an_empty_replay_buffer_is_an_error_naming_the_buffer():
     with pytest.raises(DatasetError, match="buffer: .*no transitions"):
         from_replay_buffer(ReplayBuffer(10, OBS_SPACE, ACT_SPACE))
@@ -315,3 +345,22 @@ def test_without_minari_the_error_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "minari", None)
     with pytest.raises(ImportError, match=r"pip install sb3-crr\[minari\]"):
         read_minari("D4RL/door/human-v2")
+
+
+@settings(max_examples=40, deadline=None)
+@given(buffer_size=st.integers(2, 30), n_steps=st.integers(2, 45), episode_length=st.integers(1, 7))
+def test_any_optimize_memory_usage_buffer_keeps_exact_bootstrap_targets(buffer_size, n_steps, episode_length):
+    buffer = ReplayBuffer(buffer_size, OBS_SPACE, ACT_SPACE, optimize_memory_usage=True, handle_timeout_termination=False)
+    truth = fill_buffer(buffer, n_steps, episode_length)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # no timeouts recorded: every done is read as terminal
+        dataset = from_replay_buffer(buffer)
+    expected = truth[-(buffer_size - 1) :] if n_steps >= buffer_size else truth[:-1]
+    assert dataset.n_transitions == len(expected)
+    rows = dataset.observation_rows()
+    np.testing.assert_array_equal(dataset.observations[rows], [step[1] for step in expected])
+    np.testing.assert_array_equal(dataset.terminations, [step[5] or step[6] for step in expected])
+    bootstrapped = ~dataset.terminations
+    np.testing.assert_array_equal(
+        dataset.observations[rows + 1][bootstrapped], np.array([step[4] for step in expected])[bootstrapped]
+    )

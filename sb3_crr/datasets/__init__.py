@@ -7,7 +7,7 @@ from sb3_crr.datasets.load import load_dataset
 from sb3_crr.datasets.minari_format import read_minari, write_minari
 from sb3_crr.datasets.npz import read_npz, write_npz
 from sb3_crr.datasets.sb3_buffer import from_replay_buffer, load_replay_buffer_file
-from sb3_crr.datasets.statistics import observation_statistics
+from sb3_crr.datasets.statistics import observation_statistics, scale_rewards
 from sb3_crr.datasets.validation import check_reward_support, implied_support
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "read_hdf5",
     "read_minari",
     "read_npz",
+    "scale_rewards",
     "write_hdf5",
     "write_minari",
     "write_npz",

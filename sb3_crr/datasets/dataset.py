@@ -198,6 +198,23 @@ class OfflineDataset:
                     raise DatasetError(
                         f"{name}: dtype {array.dtype} cannot stand for the env's {space.dtype}; convert the data explicitly."
                     )
+            if name != "actions" and isinstance(space, spaces.Box) and (space.bounded_below | space.bounded_above).any():
+                outside = (array < space.low) | (array > space.high)
+                if outside.any():
+                    rows = np.flatnonzero(outside.reshape(len(array), -1).any(axis=1))
+                    raise DatasetError(
+                        f"{name}: {len(rows)} rows (first at row {rows[0]}) lie outside the env's observation bounds "
+                        f"[{space.low.min()}, {space.high.max()}]; the data was not logged on this env, or needs "
+                        "the env's preprocessing."
+                    )
+        if isinstance(action_space, spaces.Discrete):
+            outside = (self.actions < action_space.start) | (self.actions >= action_space.start + action_space.n)
+            if outside.any() or not np.issubdtype(self.actions.dtype, np.integer):
+                raise DatasetError(
+                    f"actions: the env's {action_space} needs integer actions in [{action_space.start}, "
+                    f"{action_space.start + action_space.n - 1}], the data has dtype {self.actions.dtype} and range "
+                    f"[{self.actions.min()}, {self.actions.max()}]; use the env the data was logged on."
+                )
         if isinstance(action_space, spaces.Box):
             low, high = action_space.low, action_space.high
             outside = (self.actions < low) | (self.actions > high)

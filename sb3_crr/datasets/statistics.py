@@ -24,3 +24,30 @@ def observation_statistics(dataset: OfflineDataset, eps: float = 1e-6) -> tuple[
         pairs = {key: stats(value) for key, value in dataset.observations.items()}
         return {key: pair[0] for key, pair in pairs.items()}, {key: pair[1] for key, pair in pairs.items()}
     return stats(dataset.observations)
+
+
+def scale_rewards(dataset: OfflineDataset, scale: float, shift: float = 0.0) -> OfflineDataset:
+    """
+    A copy of the dataset with rewards ``scale * r + shift`` (e.g. to fit the critic's support); the change is
+    recorded in ``metadata["reward_transform"]`` so that reported returns can be mapped back.
+
+    :param dataset: the dataset (left unchanged)
+    :param scale: multiplier of the rewards, ``> 0`` (a negative one would turn the task around)
+    :param shift: added after scaling
+    :return: the new dataset, sharing the other arrays with ``dataset``
+    """
+    if not scale > 0:
+        raise ValueError(f"scale: {scale} must be > 0.")
+    metadata = dict(dataset.metadata)
+    previous = metadata.get("reward_transform", {"scale": 1.0, "shift": 0.0})
+    metadata["reward_transform"] = {"scale": previous["scale"] * scale, "shift": previous["shift"] * scale + shift}
+    return OfflineDataset(
+        dataset.observations,
+        dataset.actions,
+        (dataset.rewards * scale + shift).astype(dataset.rewards.dtype),
+        dataset.terminations,
+        dataset.truncations,
+        observation_space=dataset.observation_space,
+        action_space=dataset.action_space,
+        metadata=metadata,
+    )
