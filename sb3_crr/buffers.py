@@ -114,22 +114,36 @@ class OfflineReplayBuffer:
         episode = self._episode_of(indices)
         obs_rows = indices + episode  # episode e's observations are shifted by e rows (one final observation each)
         end = self.episode_ends[episode]
-        steps = th.clamp(end - indices, max=n_step)  # (B,) k
-        if n_step == 1:
+        if n_step == 1:  # k = 1 always (an episode ends after its last transition): no clamp, no powers
             rewards = self.rewards[indices]
-        else:
-            offsets = th.arange(n_step, device=self.device)
-            valid = offsets[None, :] < steps[:, None]  # (B, n_step)
-            window = th.clamp(indices[:, None] + offsets[None, :], max=self.n_transitions - 1)
-            powers = self.gamma ** offsets.to(self.rewards.dtype)
-            rewards = (self.rewards[window] * powers * valid).sum(dim=1)
+            dones = ((indices + 1 == end) & self.episode_terminated[episode]).to(rewards.dtype)
+            discounts = th.full_like(rewards, self.gamma)
+            return self._samples(obs_rows, indices, obs_rows + 1, dones, rewards, discounts)
+        steps = th.clamp(end - indices, max=n_step)  # (B,) k
+        offsets = th.arange(n_step, device=self.device)
+        valid = offsets[None, :] < steps[:, None]  # (B, n_step)
+        window = th.clamp(indices[:, None] + offsets[None, :], max=self.n_transitions - 1)
+        powers = self.gamma ** offsets.to(self.rewards.dtype)
+        rewards = (self.rewards[window] * powers * valid).sum(dim=1)
         dones = ((indices + steps == end) & self.episode_terminated[episode]).to(self.rewards.dtype)
         discounts = self.gamma ** steps.to(self.rewards.dtype)
+        return self._samples(obs_rows, indices, obs_rows + steps, dones, rewards, discounts)
+
+    def _samples(
+        self,
+        obs_rows: th.Tensor,
+        indices: th.Tensor,
+        next_rows: th.Tensor,
+        dones: th.Tensor,
+        rewards: th.Tensor,
+        discounts: th.Tensor,
+    ) -> ReplayBufferSamples | DictReplayBufferSamples:
+        """SB3's samples tuple from ``(B,)`` rows and values; the observations gathered from ``obs_rows`` and ``next_rows``."""
         cls = DictReplayBufferSamples if isinstance(self.observations, dict) else ReplayBufferSamples
         return cls(
             self._obs(obs_rows),
             self.actions[indices],
-            self._obs(obs_rows + steps),
+            self._obs(next_rows),
             dones[:, None],
             rewards[:, None],
             discounts[:, None],

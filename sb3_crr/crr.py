@@ -13,7 +13,13 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import (
+    DictReplayBufferSamples,
+    GymEnv,
+    MaybeCallback,
+    ReplayBufferSamples,
+    Schedule,
+)
 
 from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
@@ -55,6 +61,8 @@ class CRR(OffPolicyAlgorithm):
     :param cwp: act with the Critic Weighted Policy (paper section 3.3; temperature ``beta``)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
     :param reward_scale: multiply rewards by this before the critic sees them
+    :param compile_step: ``torch.compile`` the step's forward pass (losses and statistics) at the first step; off by
+        default: it costs a compilation and pays only where benchmarks/results/speed.md says so
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``n_components``, ``n_atoms``, ``v_min``,
         ``v_max``, ``n_critics``, ...)
     :param tensorboard_log: log folder for TensorBoard
@@ -92,6 +100,7 @@ class CRR(OffPolicyAlgorithm):
         cwp: bool = False,
         normalize_observations: bool = False,
         reward_scale: float = 1.0,
+        compile_step: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -144,6 +153,7 @@ class CRR(OffPolicyAlgorithm):
         self.cwp = cwp
         self.normalize_observations = normalize_observations
         self.reward_scale = reward_scale
+        self.compile_step = compile_step
         self.policy_kwargs.update(cwp=cwp, cwp_beta=beta, n_action_samples=n_action_samples)
         if _init_setup_model:
             if self.dataset is None:
@@ -163,6 +173,7 @@ class CRR(OffPolicyAlgorithm):
             self._set_observation_statistics()
         self._stats_sum = th.zeros(len(_STATS), device=self.device)
         self._stats_count = 0
+        self._compiled_losses: Any = None  # torch.compile of _losses, built at the first step with compile_step
 
     def set_dataset(self, dataset: Any) -> None:
         """
@@ -190,7 +201,7 @@ class CRR(OffPolicyAlgorithm):
         self.policy.set_observation_statistics(mean, std)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "dataset", "_stats_sum", "_stats_count"]
+        return [*super()._excluded_save_params(), "dataset", "_stats_sum", "_stats_count", "_compiled_losses"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "actor.optimizer", "critic.optimizer"], []
@@ -269,8 +280,25 @@ class CRR(OffPolicyAlgorithm):
     def _train_step(self, indices: th.Tensor) -> th.Tensor:
         """One critic step and one actor step on the transitions at ``indices``; returns the ``_STATS`` values."""
         assert self.replay_buffer is not None
-        policy, actor, critic = self.policy, self.policy.actor, self.policy.critic
         data = self.replay_buffer.get(indices, n_step=1)
+        q_estimate = None if self.k_step == 1 else self._kstep_return(indices)
+        if self.compile_step and self._compiled_losses is None:
+            self._compiled_losses = th.compile(self._losses)
+        compute_losses = self._compiled_losses if self.compile_step else self._losses
+        critic_loss, actor_loss, stats = compute_losses(data, q_estimate)
+        self._optimize(critic_loss + actor_loss)
+        return stats
+
+    def _losses(
+        self, data: ReplayBufferSamples | DictReplayBufferSamples, q_estimate: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        The forward pass of one step: the critic loss, the actor loss and the ``_STATS`` values on a batch.
+
+        :param data: 1-step transitions from ``OfflineReplayBuffer.get``
+        :param q_estimate: ``(B,)`` replaces Q(s, a) in the advantage (the K-step return), or None
+        """
+        policy, actor, critic = self.policy, self.policy.actor, self.policy.critic
         rewards = data.rewards.squeeze(1) * self.reward_scale  # (B,)
         bootstrap = data.discounts.squeeze(1) * (1.0 - data.dones.squeeze(1))  # (B,) γ(1 - terminal): truncation bootstraps
 
@@ -278,35 +306,33 @@ class CRR(OffPolicyAlgorithm):
         with th.no_grad():
             next_actions = policy.clip_actions(policy.actor_target(data.next_observations).sample(1)[0])
             target_logits = policy.critic_target(data.next_observations, next_actions)  # (n_critics, B, n_atoms)
-            target_values = policy.critic_target.values(target_logits)  # (n_critics, B)
             if critic.distributional:
-                lowest = target_values.argmin(dim=0)  # the ensemble member with the lowest mean, per transition
-                next_probs = th.softmax(target_logits[lowest, th.arange(len(lowest), device=lowest.device)], dim=-1)
-                target = losses.categorical_projection(next_probs, rewards, bootstrap, critic.support)
+                if critic.n_critics == 1:
+                    next_logits = target_logits[0]
+                else:  # the ensemble member with the lowest mean, per transition
+                    lowest = policy.critic_target.values(target_logits).argmin(dim=0)
+                    next_logits = target_logits[lowest, th.arange(len(lowest), device=lowest.device)]
+                target = losses.categorical_projection(th.softmax(next_logits, dim=-1), rewards, bootstrap, critic.support)
             else:
-                target = rewards + bootstrap * target_values.min(dim=0).values
+                target = rewards + bootstrap * _min_over_critics(policy.critic_target.values(target_logits))
 
         features = critic.features(data.observations)
         logits = critic.head(features, data.actions)  # (n_critics, B, n_atoms)
-        if critic.distributional:
-            critic_loss = sum(losses.categorical_critic_loss(member, target) for member in logits)
-        else:
-            critic_loss = sum(losses.scalar_critic_loss(member.squeeze(-1), target) for member in logits)
+        critic_loss = self._critic_loss(logits[0], target)
+        for member in logits[1:]:
+            critic_loss = critic_loss + self._critic_loss(member, target)
 
-        # Policy improvement (eq. 3): weights from the critic before this step's update, without gradient.
+        # Policy improvement (eq. 3): weights from the critic before this step's update, without gradient. The m
+        # policy samples go through the critic in one batched call that reuses the features of the critic step.
         dist = actor(data.observations)
         with th.no_grad():
             samples = policy.clip_actions(dist.sample(self.n_action_samples))  # (m, B, A)
-            q_samples = critic.values(critic.head(features.detach(), samples)).min(dim=0).values  # (m, B)
-            q_data = critic.values(logits.detach()).min(dim=0).values  # (B,)
-            q_estimate = q_data if self.k_step == 1 else self._kstep_return(indices)
-            adv = losses.advantage(q_estimate, q_samples, self.advantage)
+            q_samples = _min_over_critics(critic.values(critic.head(features.detach(), samples)))  # (m, B)
+            q_data = _min_over_critics(critic.values(logits.detach()))  # (B,)
+            adv = losses.advantage(q_data if q_estimate is None else q_estimate, q_samples, self.advantage)
             weights = losses.filter_weights(adv, self.filter, self.beta, self.max_weight)
         actor_loss = losses.actor_loss(dist.log_prob(data.actions), weights)
-
-        self._optimize(critic, critic_loss)
-        self._optimize(actor, actor_loss)
-        return th.stack(
+        stats = th.stack(
             [
                 critic_loss.detach(),
                 actor_loss.detach(),
@@ -317,7 +343,15 @@ class CRR(OffPolicyAlgorithm):
                 dist.entropy_proxy().detach(),
             ]
         )
+        return critic_loss, actor_loss, stats
 
+    def _critic_loss(self, logits: th.Tensor, target: th.Tensor) -> th.Tensor:
+        """:param logits: ``(B, n_atoms)`` of one critic; :param target: its projected target ``(B, n_atoms)`` or ``(B,)``."""
+        if self.policy.critic.distributional:
+            return losses.categorical_critic_loss(logits, target)
+        return losses.scalar_critic_loss(logits.squeeze(-1), target)
+
+    @th.no_grad()
     def _kstep_return(self, indices: th.Tensor) -> th.Tensor:
         """Σ_{i<K} γ^i r_{t+i} + γ^K mean_j Q(s_{t+K}, ã_j), ã_j ~ π(·|s_{t+K}) (appendix A.3); ``(B,)``."""
         assert self.replay_buffer is not None
@@ -327,12 +361,20 @@ class CRR(OffPolicyAlgorithm):
         q_later = self.policy.critic.q_value(data.next_observations, later)  # (m, B)
         return losses.kstep_return(data.rewards.squeeze(1) * self.reward_scale, bootstrap, q_later)
 
-    def _optimize(self, model: th.nn.Module, loss: th.Tensor) -> None:
-        model.optimizer.zero_grad(set_to_none=True)
+    def _optimize(self, loss: th.Tensor) -> None:
+        """
+        One backward pass of critic loss + actor loss, then each network's (clipped) Adam step. The two losses
+        depend on disjoint parameters (the actor's weights are constants), so each network gets exactly the gradient
+        of its own loss, as with two backward passes, for one walk of the autograd graph.
+        """
+        models = (self.policy.critic, self.policy.actor)
+        for model in models:
+            model.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if self.max_grad_norm is not None:
-            th.nn.utils.clip_grad_norm_(model.parameters(), self.max_grad_norm)
-        model.optimizer.step()
+        for model in models:
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(model.parameters(), self.max_grad_norm)
+            model.optimizer.step()
 
     @th.no_grad()
     def _update_targets(self) -> None:
@@ -348,6 +390,11 @@ class CRR(OffPolicyAlgorithm):
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         # SB3's off-policy setup handles a live replay buffer; offline there is none to truncate.
         return BaseAlgorithm._setup_learn(self, *args, **kwargs)
+
+
+def _min_over_critics(values: th.Tensor) -> th.Tensor:
+    """:return: the minimum over the ensemble (dimension 0); a view, without a reduction, for a single critic."""
+    return values[0] if values.shape[0] == 1 else values.min(dim=0).values
 
 
 def _env_id_of(env: Any) -> str | None:

@@ -39,6 +39,9 @@ class GaussianMixture:
         x = actions.unsqueeze(-2)  # (..., B, 1, A)
         z = (x - self.means) / self.stds
         component = (-0.5 * z.pow(2) - self.stds.log() - 0.5 * math.log(2 * math.pi)).sum(dim=-1)  # (..., B, K)
+        if self.n_components == 1:
+            # one Gaussian: its log-weight is exactly 0 and the logsumexp over one term is that term
+            return component.squeeze(-1)
         return th.logsumexp(F.log_softmax(self.logits, dim=-1) + component, dim=-1)
 
     def sample(self, n: int) -> th.Tensor:
@@ -49,6 +52,9 @@ class GaussianMixture:
         """
         with th.no_grad():
             batch, k, dim = self.means.shape
+            if k == 1:  # one Gaussian: no component to draw
+                means, stds = self.means[:, 0], self.stds[:, 0]
+                return means + stds * th.randn((n, batch, dim), dtype=means.dtype, device=means.device)
             index = th.multinomial(F.softmax(self.logits, dim=-1), n, replacement=True).T  # (n, B)
             gather = index[..., None, None].expand(n, batch, 1, dim)
             means = self.means.expand(n, batch, k, dim).gather(2, gather).squeeze(2)

@@ -8,6 +8,8 @@ function here checks its inputs' shapes so that such a bug raises instead of sil
 
 from __future__ import annotations
 
+import math
+
 import torch as th
 import torch.nn.functional as F
 
@@ -71,7 +73,7 @@ def filter_weights(adv: th.Tensor, kind: str, beta: float = 1.0, max_weight: flo
     adv = adv.detach()
     if kind == "exp":
         # clamp the exponent first: exp(A/β) may overflow to inf before the min
-        return th.exp(th.clamp(adv / beta, max=float(th.log(th.tensor(max_weight))))).clamp(max=max_weight)
+        return th.exp(th.clamp(adv / beta, max=math.log(max_weight))).clamp(max=max_weight)
     if kind == "binary":
         return (adv > 0).to(adv.dtype)
     if kind == "bc":
