@@ -252,10 +252,10 @@ def test_from_transitions_splits_an_episode_whose_next_observation_jumps_with_a_
     np.testing.assert_array_equal(split.episode_terminated, [False, True])
 
 
-def test_observations_outside_finite_env_bounds_are_an_error_naming_observations():
+def test_observations_outside_finite_env_bounds_warn_naming_observations():
     dataset = make_dataset()
     dataset.observations[5, 2] = 7.0
-    with pytest.raises(DatasetError, match="observations: 1 rows .*row 5.* outside the env's observation bounds"):
+    with pytest.warns(UserWarning, match="observations: 1 rows .*row 5.* outside the env's observation bounds"):
         dataset.check_spaces(spaces.Box(-5, 5, (3,), np.float32), dataset.action_space)
 
 

@@ -201,11 +201,13 @@ class OfflineDataset:
             if name != "actions" and isinstance(space, spaces.Box) and (space.bounded_below | space.bounded_above).any():
                 outside = (array < space.low) | (array > space.high)
                 if outside.any():
+                    # a warning, not an error: declared observation bounds are often loose promises (e.g. velocities)
                     rows = np.flatnonzero(outside.reshape(len(array), -1).any(axis=1))
-                    raise DatasetError(
+                    warnings.warn(
                         f"{name}: {len(rows)} rows (first at row {rows[0]}) lie outside the env's observation bounds "
-                        f"[{space.low.min()}, {space.high.max()}]; the data was not logged on this env, or needs "
-                        "the env's preprocessing."
+                        f"[{space.low.min()}, {space.high.max()}]; check that the data was logged on this env with its "
+                        "preprocessing.",
+                        stacklevel=2,
                     )
         if isinstance(action_space, spaces.Discrete):
             outside = (self.actions < action_space.start) | (self.actions >= action_space.start + action_space.n)
