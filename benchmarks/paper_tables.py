@@ -1,0 +1,518 @@
+"""
+The paper's tables on our data: a grid of presets × tasks × seeds, each run trained offline with CRR (or a d3rlpy
+baseline) and evaluated with the protocol of appendix A.2, one CSV row per (preset, task, seed, snapshot); then the
+markdown table, the plots and the aggregate statistics drawn from the CSV (``benchmarks/report.py``).
+
+Run the grid (local Ray with 2 CPUs; ``--address auto`` joins a running cluster; ``--backend local`` is sequential)::
+
+    python benchmarks/paper_tables.py run --tasks cartpole-swingup walker-walk cheetah-run \\
+        --presets bc crr_exp crr_exp_nocwp crr_binary crr_binary_nocwp crr_binary_max crr_binary_max_nocwp \\
+        crr_binary_max_kstep5 d3rlpy_crr d3rlpy_bc --seeds 0 1 2 --steps 3000 --snapshot-interval 1000 --n-episodes 5
+
+    python benchmarks/paper_tables.py report --out benchmarks/results/paper_tables
+
+A preset and its ``_nocwp`` twin differ only in how the policy acts, so they are trained once and the same model is
+evaluated in both acting modes at every snapshot (CWP for the preset, the noise-free mixture for ``_nocwp``).
+Rerunning skips the runs already in the CSV; a run that crashes is reported with its error and the others go on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import os
+import pathlib
+import sys
+import time
+import traceback
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+from stable_baselines3.common.logger import KVWriter
+
+HERE = pathlib.Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+import d3rlpy_baselines  # noqa: E402 - benchmarks/ is not a package: found through the path set above
+
+REPO = HERE.parent
+DEFAULT_OUT = HERE / "results" / "paper_tables"
+
+# name -> (env id, dataset source: a path, a Minari id, or an env id with a dataset embedded in sb3_crr)
+TASKS: dict[str, tuple[str, str]] = {
+    "cartpole-swingup": ("dm_control/cartpole-swingup-v0", "dm_control/cartpole-swingup-v0"),
+    "walker-walk": ("dm_control/walker-walk-v0", str(HERE / "data" / "walker_walk.npz")),
+    "cheetah-run": ("dm_control/cheetah-run-v0", str(HERE / "data" / "cheetah_run.npz")),
+}
+D3RLPY_PRESETS = ("d3rlpy_crr", "d3rlpy_bc", "d3rlpy_bcq")
+# d3rlpy's CRR column is configured like this preset of ours (filter and advantage), acting without CWP.
+D3RLPY_CRR_LIKE = "crr_binary_max"
+
+COLUMNS = [
+    "preset",
+    "task",
+    "seed",
+    "step",
+    "mean_return",
+    "std_return",
+    "n_episodes",
+    "weight_nonzero",
+    "mode",
+    "run",
+    "env_id",
+    "dataset",
+    "dataset_mean_return",
+    "dataset_max_return",
+    "dataset_transitions",
+    "total_steps",
+    "snapshot_interval",
+    "batch_size",
+    "wall_time_s",
+    "train_time_s",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """Budgets of one grid: gradient steps per run, snapshot interval, episodes per snapshot, batch size."""
+
+    total_steps: int
+    snapshot_interval: int
+    n_episodes: int
+    batch_size: int = 256
+    n_eval_envs: int = 5
+
+
+def protocol_from_args(args: argparse.Namespace) -> Protocol:
+    """
+    The paper's protocol (``--protocol paper``: 50,000-step snapshots, 300 episodes, 1024 batch, 1M steps) or the
+    explicit smaller budgets given on the command line.
+
+    :param args: the parsed command line
+    """
+    if args.protocol == "paper":
+        from sb3_crr.evaluation import PROTOCOLS
+
+        paper = PROTOCOLS["paper"]
+        return Protocol(
+            total_steps=args.steps or 1_000_000,
+            snapshot_interval=paper.snapshot_interval,
+            n_episodes=paper.n_episodes,
+            batch_size=1024,
+            n_eval_envs=args.n_eval_envs,
+        )
+    return Protocol(args.steps, args.snapshot_interval, args.n_episodes, args.batch_size, args.n_eval_envs)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """
+    One training run: ``outputs`` are the (preset, acting mode) columns evaluated from its one model.
+
+    :param run: the run's name (the preset without ``_nocwp``, or the d3rlpy baseline)
+    :param task: the task's name
+    :param env_id: gymnasium id of the evaluation env
+    :param dataset: the dataset source
+    :param seed: the seed
+    :param outputs: ``(preset, mode)`` pairs
+    :param kwargs: CRR keywords (without ``cwp``), or ``{}`` for d3rlpy
+    :param protocol: budgets
+    """
+
+    run: str
+    task: str
+    env_id: str
+    dataset: str
+    seed: int
+    outputs: tuple[tuple[str, str], ...]
+    kwargs: tuple[tuple[str, Any], ...]
+    protocol: Protocol
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return (self.run, self.task, self.seed)
+
+    @property
+    def label(self) -> str:
+        return f"{self.run}/{self.task}/seed{self.seed}"
+
+
+def group_presets(presets: Sequence[str]) -> list[tuple[str, tuple[tuple[str, str], ...], dict[str, Any]]]:
+    """
+    Group presets that differ only by CWP into one run each.
+
+    :param presets: preset names (``sb3_crr.presets.PRESETS`` and ``D3RLPY_PRESETS``)
+    :return: ``(run name, ((preset, mode), ...), CRR keywords without cwp)`` per run, in the order first seen
+    """
+    from sb3_crr.presets import preset as get_preset
+
+    groups: dict[Any, tuple[str, list[tuple[str, str]], dict[str, Any]]] = {}
+    for name in presets:
+        if name in D3RLPY_PRESETS:
+            groups[("d3rlpy", name)] = (name, [(name, "deterministic")], {})
+            continue
+        kwargs = get_preset(name)
+        cwp = kwargs.pop("cwp", False)
+        key = tuple(sorted(kwargs.items()))
+        run_name = name.removesuffix("_nocwp")
+        entry = groups.setdefault(key, (run_name, [], kwargs))
+        entry[1].append((name, "cwp" if cwp else "deterministic"))
+    return [(run, tuple(outputs), kwargs) for run, outputs, kwargs in groups.values()]
+
+
+def parse_task(spec: str) -> tuple[str, str, str]:
+    """
+    ``NAME`` (one of ``TASKS``) or ``NAME=ENV_ID:DATASET``.
+
+    :param spec: the task argument
+    :return: ``(name, env id, dataset source)``
+    """
+    if "=" in spec:
+        name, rest = spec.split("=", 1)
+        env_id, _, dataset = rest.partition(":")
+        return name, env_id, dataset or env_id
+    if spec not in TASKS:
+        raise KeyError(f"unknown task {spec!r}; known: {sorted(TASKS)} (or give NAME=ENV_ID:DATASET)")
+    return (spec, *TASKS[spec])
+
+
+def make_grid(
+    presets: Sequence[str], tasks: Sequence[tuple[str, str, str]], seeds: Sequence[int], protocol: Protocol
+) -> list[RunSpec]:
+    """
+    Every (run, task, seed) of the grid, tasks first so that the first task's table fills in first.
+
+    :param presets: preset names
+    :param tasks: ``(name, env id, dataset)`` triples
+    :param seeds: seeds
+    :param protocol: budgets
+    """
+    runs = []
+    for task, env_id, dataset in tasks:
+        for seed in seeds:
+            for run, outputs, kwargs in group_presets(presets):
+                runs.append(RunSpec(run, task, env_id, dataset, seed, outputs, tuple(sorted(kwargs.items())), protocol))
+    return runs
+
+
+# ---------------------------------------------------------------------------------------------------- one run
+def _dataset_available(source: str) -> bool:
+    looks_like_file = source.endswith((".npz", ".hdf5", ".h5", ".pkl", ".pickle")) or os.sep in source.lstrip("./")
+    if source.startswith("dm_control/"):
+        from sb3_crr.datasets import embedded_dataset_path
+
+        return embedded_dataset_path(source) is not None
+    return pathlib.Path(source).exists() if looks_like_file else True
+
+
+class _WeightFraction(KVWriter):
+    """An SB3 ``KVWriter`` that keeps ``train/weight_nonzero`` (the binary filter's kept fraction) per dump step."""
+
+    def __init__(self) -> None:
+        self.values: dict[int, float] = {}
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, Any], step: int = 0) -> None:
+        if "train/weight_nonzero" in key_values:
+            self.values[int(step)] = float(key_values["train/weight_nonzero"])
+
+    def close(self) -> None:
+        pass
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """
+    Train one run and evaluate its snapshots; never raises.
+
+    :param spec: the run
+    :return: ``{"key", "label", "rows", "error", "seconds"}``; ``rows`` is empty and ``error`` set when it crashed
+    """
+    start = time.perf_counter()
+    try:
+        rows = _run(spec)
+        return {"key": spec.key, "label": spec.label, "rows": rows, "error": None, "seconds": time.perf_counter() - start}
+    except Exception as error:  # noqa: BLE001 - a crashing run is reported, the grid goes on
+        message = f"{type(error).__name__}: {error}\n{traceback.format_exc()}"
+        return {"key": spec.key, "label": spec.label, "rows": [], "error": message, "seconds": time.perf_counter() - start}
+
+
+def _run(spec: RunSpec) -> list[dict[str, Any]]:
+    import numpy as np
+    import torch as th
+
+    from sb3_crr.datasets import load_dataset
+    from sb3_crr.evaluation import evaluate, make_eval_env
+
+    th.set_num_threads(1)
+    if os.getpriority(os.PRIO_PROCESS, 0) > 0:  # Ray starts workers at nice 15: compete evenly with the driver's peers
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, 0)
+    protocol = spec.protocol
+    dataset = load_dataset(spec.dataset)
+    returns = dataset.episode_returns
+    eval_env = make_eval_env(spec.env_id, n_envs=protocol.n_eval_envs, seed=10_000 + spec.seed)
+    start = time.perf_counter()
+    eval_seconds = [0.0]
+    snapshots: list[tuple[int, str, str, Any, float, float]] = []
+
+    def snapshot(step: int, model: Any) -> None:
+        t0 = time.perf_counter()
+        for preset, mode in spec.outputs:
+            result = evaluate(model, eval_env, protocol.n_episodes, mode)
+            snapshots.append((step, preset, mode, result, 0.0, 0.0))
+        eval_seconds[0] += time.perf_counter() - t0
+        wall = time.perf_counter() - start
+        for i in range(len(snapshots) - len(spec.outputs), len(snapshots)):
+            snapshots[i] = (*snapshots[i][:4], wall, wall - eval_seconds[0])
+
+    weights = _WeightFraction()
+    if spec.run in D3RLPY_PRESETS:
+        crr_kwargs = None
+        if spec.run == "d3rlpy_crr":
+            from sb3_crr.presets import preset as get_preset
+
+            like = get_preset(D3RLPY_CRR_LIKE)
+            crr_kwargs = dict(weight_type=like["filter"], advantage_type=like["advantage"])
+        d3rlpy_baselines.train_d3rlpy(
+            spec.run,
+            dataset,
+            protocol.total_steps,
+            protocol.snapshot_interval,
+            snapshot,
+            seed=spec.seed,
+            batch_size=protocol.batch_size,
+            crr_kwargs=crr_kwargs,
+        )
+    else:
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.logger import Logger
+
+        from sb3_crr import CRR
+
+        model = CRR(
+            "MlpPolicy",
+            spec.env_id,
+            dataset=dataset,
+            batch_size=protocol.batch_size,
+            seed=spec.seed,
+            device="cpu",
+            **dict(spec.kwargs),
+        )
+        model.set_logger(Logger(folder=None, output_formats=[weights]))  # type: ignore[list-item]
+
+        class Snapshots(BaseCallback):
+            def _on_step(self) -> bool:
+                if self.num_timesteps % protocol.snapshot_interval == 0:
+                    snapshot(self.num_timesteps, self.model)
+                return True
+
+        # The logger dumps (so the weight fraction is recorded) at every snapshot, after the snapshot's evaluation.
+        model.learn(protocol.total_steps, callback=Snapshots(), log_interval=protocol.snapshot_interval)
+    eval_env.close()
+
+    rows = []
+    for step, preset, mode, result, wall, train in snapshots:
+        rows.append(
+            {
+                "preset": preset,
+                "task": spec.task,
+                "seed": spec.seed,
+                "step": step,
+                "mean_return": result.mean,
+                "std_return": result.std,
+                "n_episodes": len(result.returns),
+                "weight_nonzero": weights.values.get(step, float("nan")),
+                "mode": mode,
+                "run": spec.run,
+                "env_id": spec.env_id,
+                "dataset": spec.dataset,
+                "dataset_mean_return": float(np.mean(returns)),
+                "dataset_max_return": float(np.max(returns)),
+                "dataset_transitions": dataset.n_transitions,
+                "total_steps": protocol.total_steps,
+                "snapshot_interval": protocol.snapshot_interval,
+                "batch_size": protocol.batch_size,
+                "wall_time_s": round(wall, 2),
+                "train_time_s": round(train, 2),
+            }
+        )
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------------- the CSV
+def read_rows(path: pathlib.Path) -> list[dict[str, str]]:
+    """:return: the CSV's rows (empty when there is no file)"""
+    if not path.exists():
+        return []
+    with path.open(newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def done_keys(path: pathlib.Path) -> set[tuple[str, str, int]]:
+    """:return: the (run, task, seed) of every run with rows in the CSV"""
+    return {(row["run"], row["task"], int(row["seed"])) for row in read_rows(path)}
+
+
+def append_rows(path: pathlib.Path, rows: Iterable[dict[str, Any]]) -> None:
+    """Append rows to the CSV, writing its header first when it is new."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.exists() or path.stat().st_size == 0
+    with path.open("a", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=COLUMNS)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+# ---------------------------------------------------------------------------------------------------- backends
+def run_grid(
+    runs: Sequence[RunSpec],
+    csv_path: pathlib.Path,
+    backend: str = "ray",
+    address: str | None = None,
+    num_cpus: int = 2,
+    log: Any = print,
+) -> list[dict[str, Any]]:
+    """
+    Run the runs not yet in the CSV, appending each one's rows as it completes.
+
+    :param runs: the grid
+    :param csv_path: the results CSV
+    :param backend: ``"ray"`` (one Ray task per run, 1 CPU each) or ``"local"`` (sequential, in this process)
+    :param address: Ray cluster address (``"auto"`` for a running one); None starts a local Ray with ``num_cpus``
+    :param num_cpus: CPUs of the local Ray
+    :param log: where progress lines go
+    :return: the outcome of every run executed now (see ``run_one``)
+    """
+    done = done_keys(csv_path)
+    todo = [spec for spec in runs if spec.key not in done]
+    skipped = [spec for spec in todo if not _dataset_available(spec.dataset)]
+    for spec in skipped:
+        log(f"skip {spec.label}: dataset {spec.dataset} is not there yet")
+    todo = [spec for spec in todo if spec not in skipped]
+    log(f"{len(runs)} runs in the grid, {len(runs) - len(todo) - len(skipped)} already in {csv_path}, {len(todo)} to run")
+    outcomes: list[dict[str, Any]] = []
+    start = time.perf_counter()
+
+    def record(outcome: dict[str, Any]) -> None:
+        outcomes.append(outcome)
+        elapsed = time.perf_counter() - start
+        status = "done"
+        if outcome["error"] is not None:
+            status = "FAILED"
+            log(f"run {outcome['label']} failed:\n{outcome['error']}")
+        else:
+            append_rows(csv_path, outcome["rows"])
+            last = [row for row in outcome["rows"] if row["step"] == max(r["step"] for r in outcome["rows"])]
+            status += " " + ", ".join(f"{row['preset']}={row['mean_return']:.1f}" for row in last)
+        remaining = len(todo) - len(outcomes)
+        eta = elapsed / len(outcomes) * remaining
+        log(
+            f"[{len(outcomes)}/{len(todo)}] {outcome['label']} {status} in {outcome['seconds']:.0f} s "
+            f"(elapsed {elapsed / 60:.1f} min, ETA {eta / 60:.1f} min)"
+        )
+
+    if not todo:
+        return outcomes
+    if backend == "local":
+        for spec in todo:
+            record(run_one(spec))
+        return outcomes
+    if backend != "ray":
+        raise ValueError(f"backend must be 'ray' or 'local', got {backend!r}")
+
+    import ray
+    import ray.cloudpickle
+
+    for name in ("d3rlpy_baselines", __name__):
+        if name in sys.modules and name != "__main__":
+            ray.cloudpickle.register_pickle_by_value(sys.modules[name])  # workers need no copy of benchmarks/
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address is None:
+            env_vars = {"PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+            ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env={"env_vars": env_vars}, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    remote = ray.remote(num_cpus=1, max_retries=0)(run_one)
+    pending = {remote.remote(spec): spec for spec in todo}
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                spec = pending.pop(ref)
+                try:
+                    outcome = ray.get(ref)
+                except Exception as error:  # noqa: BLE001 - e.g. the worker died: report and go on
+                    outcome = {"key": spec.key, "label": spec.label, "rows": [], "error": repr(error), "seconds": float("nan")}
+                record(outcome)
+    finally:
+        if started_here:
+            ray.shutdown()
+    return outcomes
+
+
+# ---------------------------------------------------------------------------------------------------- CLI
+DEFAULT_PRESETS = [
+    "bc",
+    "crr_exp",
+    "crr_exp_nocwp",
+    "crr_binary",
+    "crr_binary_nocwp",
+    "crr_binary_max",
+    "crr_binary_max_nocwp",
+    "crr_binary_max_kstep5",
+    "d3rlpy_crr",
+    "d3rlpy_bc",
+    "d3rlpy_bcq",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the grid (skipping runs already in the CSV), then write the report")
+    run.add_argument("--tasks", nargs="+", default=list(TASKS), help=f"names in {sorted(TASKS)} or NAME=ENV_ID:DATASET")
+    run.add_argument("--presets", nargs="+", default=DEFAULT_PRESETS)
+    run.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    run.add_argument("--protocol", choices=["paper", "custom"], default="custom", help="paper: A.2's values")
+    run.add_argument("--steps", type=int, default=3000, help="gradient steps per run")
+    run.add_argument("--snapshot-interval", type=int, default=1000, help="gradient steps between snapshots")
+    run.add_argument("--n-episodes", type=int, default=5, help="episodes per snapshot")
+    run.add_argument("--batch-size", type=int, default=256)
+    run.add_argument("--n-eval-envs", type=int, default=5, help="envs stepped together in an evaluation")
+    run.add_argument("--backend", choices=["ray", "local"], default="ray")
+    run.add_argument("--address", default=None, help="Ray cluster address ('auto': the running cluster)")
+    run.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray started when no --address")
+    run.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
+    run.add_argument("--no-report", action="store_true")
+    report = sub.add_parser("report", help="write table.md, the plots and the aggregate statistics from results.csv")
+    report.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "run":
+        protocol = protocol_from_args(args)
+        if protocol.total_steps % protocol.snapshot_interval:
+            raise SystemExit("--steps must be a multiple of --snapshot-interval")
+        grid = make_grid(args.presets, [parse_task(task) for task in args.tasks], args.seeds, protocol)
+        outcomes = run_grid(grid, args.out / "results.csv", args.backend, args.address, args.num_cpus)
+        failed = [outcome["label"] for outcome in outcomes if outcome["error"] is not None]
+        if failed:
+            print(f"{len(failed)} runs failed: {failed}")
+        if args.no_report:
+            return 1 if failed else 0
+    import report
+
+    report.write_report(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,504 @@
+"""
+From the benchmark's ``results.csv`` (one row per preset, task, seed and snapshot): the markdown table laid out like
+the paper's table 5, the plots (learning curves, CWP ablation, K-step ablation, binary filter's kept fraction
+against return), the aggregate statistics over tasks (IQM and optimality gap with bootstrap confidence intervals),
+and the paper's qualitative findings checked on the numbers.
+
+``python benchmarks/report.py benchmarks/results/paper_tables``
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import pathlib
+import sys
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from sb3_crr.evaluation import aggregate_seeds, seed_score
+
+PRESET_ORDER = [
+    "bc",
+    "crr_exp_nocwp",
+    "crr_exp",
+    "crr_exp_max_nocwp",
+    "crr_exp_max",
+    "crr_binary_nocwp",
+    "crr_binary",
+    "crr_binary_max_nocwp",
+    "crr_binary_max",
+    "crr_binary_max_kstep5",
+    "d3rlpy_bc",
+    "d3rlpy_crr",
+    "d3rlpy_bcq",
+]
+TASK_ORDER = ["cartpole-swingup", "walker-walk", "cheetah-run"]
+# The paper's "easy" dm-control tasks, where binary max wins (section 9 of PAPER.md).
+EASY_TASKS = ("cartpole-swingup", "walker-walk", "finger-turn_hard")
+CRR_PRESETS = [name for name in PRESET_ORDER if name.startswith("crr_") and "kstep" not in name]
+CWP_PAIRS = [(name, f"{name}_nocwp") for name in ("crr_exp", "crr_exp_max", "crr_binary", "crr_binary_max")]
+
+
+# ---------------------------------------------------------------------------------------------------- scores
+def load(path: pathlib.Path) -> list[dict[str, Any]]:
+    """:return: the CSV's rows with numbers parsed"""
+    rows = []
+    with pathlib.Path(path).open(newline="") as file:
+        for row in csv.DictReader(file):
+            parsed: dict[str, Any] = dict(row)
+            for key in ("seed", "step", "n_episodes", "total_steps", "snapshot_interval", "batch_size", "dataset_transitions"):
+                if row.get(key) not in (None, ""):
+                    parsed[key] = int(float(row[key]))
+            for key in ("mean_return", "std_return", "weight_nonzero", "dataset_mean_return", "dataset_max_return"):
+                value = row.get(key)
+                parsed[key] = float(value) if value not in (None, "", "nan") else math.nan
+            for key in ("wall_time_s", "train_time_s"):
+                parsed[key] = float(row[key]) if row.get(key) not in (None, "") else math.nan
+            rows.append(parsed)
+    return rows
+
+
+def _ordered(names: Sequence[str], order: Sequence[str]) -> list[str]:
+    known = [name for name in order if name in names]
+    return known + sorted(set(names) - set(known))
+
+
+def seed_scores(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], dict[int, float]]:
+    """
+    A.2: each seed's score is its best snapshot's mean return.
+
+    :param rows: the CSV rows
+    :return: ``{(task, preset): {seed: score}}``
+    """
+    snapshots: dict[tuple[str, str, int], list[float]] = defaultdict(list)
+    for row in rows:
+        snapshots[(row["task"], row["preset"], row["seed"])].append(row["mean_return"])
+    scores: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
+    for (task, preset, seed), means in snapshots.items():
+        scores[(task, preset)][seed] = seed_score(means)
+    return dict(scores)
+
+
+def summary(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """:return: ``{(task, preset): (mean over seeds, std over seeds, number of seeds)}`` of the seed scores"""
+    out = {}
+    for key, by_seed in seed_scores(rows).items():
+        mean, std = aggregate_seeds(list(by_seed.values()))
+        out[key] = (mean, std, len(by_seed))
+    return out
+
+
+def dataset_returns(rows: Sequence[dict[str, Any]]) -> dict[str, tuple[float, float]]:
+    """:return: ``{task: (dataset mean episode return, dataset max episode return)}``"""
+    return {row["task"]: (row["dataset_mean_return"], row["dataset_max_return"]) for row in rows}
+
+
+# ---------------------------------------------------------------------------------------------------- table
+def markdown_table(rows: Sequence[dict[str, Any]], presets: Sequence[str] | None = None) -> str:
+    """
+    Rows tasks, columns presets, cells ``mean ± std`` over seeds of the best-snapshot scores, the best of a row in
+    bold (ties all bold), and the dataset's mean (and best) episode return.
+
+    :param rows: the CSV rows
+    :param presets: the columns (default: every preset in the rows, in the paper's order)
+    :return: the markdown table
+    """
+    stats = summary(rows)
+    tasks = _ordered({task for task, _ in stats}, TASK_ORDER)
+    presets = list(presets) if presets is not None else _ordered({preset for _, preset in stats}, PRESET_ORDER)
+    data = dataset_returns(rows)
+    lines = [
+        "| task | " + " | ".join(presets) + " | dataset mean (max) |",
+        "|---|" + "---|" * len(presets) + "---|",
+    ]
+    for task in tasks:
+        means = [stats[(task, p)][0] for p in presets if (task, p) in stats]
+        best = max(means) if means else math.nan
+        cells = []
+        for preset in presets:
+            if (task, preset) not in stats:
+                cells.append("—")
+                continue
+            mean, std, n = stats[(task, preset)]
+            cell = f"{mean:.1f} ± {std:.1f}"
+            if n < 3:
+                cell += f" ({n} seed{'s' if n > 1 else ''})"
+            cells.append(f"**{cell}**" if mean == best else cell)
+        mean_return, max_return = data[task]
+        lines.append(f"| {task} | " + " | ".join(cells) + f" | {mean_return:.1f} ({max_return:.1f}) |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------- aggregates
+def normalised_scores(rows: Sequence[dict[str, Any]]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """
+    Seed scores normalised per task by its dataset: 0 is the dataset's mean episode return, 1 its best episode.
+
+    :param rows: the CSV rows
+    :return: ``{preset: (n_seeds, n_tasks) array}`` for the presets with the same seeds on every task, and the tasks
+    """
+    scores = seed_scores(rows)
+    data = dataset_returns(rows)
+    tasks = _ordered({task for task, _ in scores}, TASK_ORDER)
+    out = {}
+    for preset in _ordered({preset for _, preset in scores}, PRESET_ORDER):
+        if not all((task, preset) in scores for task in tasks):
+            continue
+        seeds = sorted(set.intersection(*(set(scores[(task, preset)]) for task in tasks)))
+        if not seeds:
+            continue
+        matrix = np.empty((len(seeds), len(tasks)))
+        for j, task in enumerate(tasks):
+            low, high = data[task]
+            for i, seed in enumerate(seeds):
+                matrix[i, j] = (scores[(task, preset)][seed] - low) / max(high - low, 1e-8)
+        out[preset] = matrix
+    return out, tasks
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean of all the scores (the middle 50%, as rliable's ``aggregate_iqm``)."""
+    values = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    n = len(values)
+    # scipy.stats.trim_mean(values, 0.25): drop int(0.25 n) from each end
+    cut = int(0.25 * n)
+    return float(values[cut : n - cut].mean())
+
+
+def optimality_gap(scores: np.ndarray, gamma: float = 1.0) -> float:
+    """How far the scores fall short of ``gamma`` on average (rliable's ``aggregate_optimality_gap``)."""
+    return float(gamma - np.minimum(np.asarray(scores, dtype=np.float64), gamma).mean())
+
+
+def _numpy_interval_estimates(
+    score_dict: dict[str, np.ndarray], func: Callable[[np.ndarray], np.ndarray], reps: int, seed: int = 0
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Stratified bootstrap (resample seeds within each task) with percentile 95% intervals, like rliable's."""
+    rng = np.random.default_rng(seed)
+    points, intervals = {}, {}
+    for name, scores in score_dict.items():
+        n_runs, n_tasks = scores.shape
+        samples = []
+        for _ in range(reps):
+            idx = rng.integers(0, n_runs, size=(n_runs, n_tasks))
+            samples.append(func(np.take_along_axis(scores, idx, axis=0)))
+        samples_array = np.asarray(samples)
+        points[name] = func(scores)
+        intervals[name] = np.percentile(samples_array, [2.5, 97.5], axis=0)
+    return points, intervals
+
+
+def aggregate(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[dict[str, Any], str]:
+    """
+    IQM and optimality gap over tasks and seeds, with 95% stratified-bootstrap confidence intervals.
+
+    Uses ``rliable`` when it imports, else the same computation in plain numpy (the backend used is returned).
+
+    :param rows: the CSV rows
+    :param reps: bootstrap replications
+    :return: ``({preset: (point (2,), interval (2, 2))}, backend)``: index 0 is IQM, 1 the optimality gap
+    """
+    score_dict, _ = normalised_scores(rows)
+    if not score_dict:
+        return {}, "none"
+
+    def func(x: np.ndarray) -> np.ndarray:
+        return np.array([iqm(x), optimality_gap(x)])
+
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+
+        def rly_func(x: np.ndarray) -> np.ndarray:
+            return np.array([metrics.aggregate_iqm(x), metrics.aggregate_optimality_gap(x)])
+
+        points, intervals = rly.get_interval_estimates(score_dict, rly_func, reps=reps)
+        backend = "rliable"
+    except Exception:  # noqa: BLE001 - rliable 1.2 fails to import with pandas 3 (through arch): numpy fallback
+        points, intervals = _numpy_interval_estimates(score_dict, func, reps)
+        backend = "numpy stratified bootstrap (rliable did not import)"
+    return {name: (np.asarray(points[name]), np.asarray(intervals[name])) for name in score_dict}, backend
+
+
+# ---------------------------------------------------------------------------------------------------- findings
+def _fmt(stat: tuple[float, float, int] | None) -> str:
+    return "—" if stat is None else f"{stat[0]:.1f} ± {stat[1]:.1f}"
+
+
+def findings(rows: Sequence[dict[str, Any]]) -> str:
+    """
+    The paper's qualitative findings checked on these numbers, each confirmed or not per task.
+
+    A ">=" finding holds when the first mean is at least the second minus the larger of the two seed stds (no harm
+    within seed noise); CRR ≫ BC holds when the best CRR column beats BC by more than both stds and by 20%.
+
+    :param rows: the CSV rows
+    :return: markdown bullet lists
+    """
+    stats = summary(rows)
+    tasks = _ordered({task for task, _ in stats}, TASK_ORDER)
+    data = dataset_returns(rows)
+    out = []
+
+    def no_worse(a: tuple[float, float, int], b: tuple[float, float, int]) -> bool:
+        return a[0] >= b[0] - max(a[1], b[1])
+
+    out.append("**CRR ≫ BC on mixed-quality data** (best CRR column vs `bc`):")
+    for task in tasks:
+        bc = stats.get((task, "bc"))
+        crr = [(stats[(task, p)], p) for p in CRR_PRESETS if (task, p) in stats]
+        if bc is None or not crr:
+            continue
+        best, name = max(crr, key=lambda item: item[0][0])
+        ok = best[0] - bc[0] > max(best[1], bc[1]) and best[0] > 1.2 * bc[0]
+        ratio = best[0] / bc[0] if bc[0] else math.inf
+        out.append(
+            f"- {task}: `{name}` {_fmt(best)} vs bc {_fmt(bc)} (×{ratio:.2f}; dataset mean {data[task][0]:.1f}) — "
+            f"{'confirmed' if ok else 'not confirmed'}"
+        )
+    out.append("\n**Binary max ≥ binary on the easy tasks** (same acting mode):")
+    for task in tasks:
+        for suffix in ("", "_nocwp"):
+            a, b = stats.get((task, f"crr_binary_max{suffix}")), stats.get((task, f"crr_binary{suffix}"))
+            if a is None or b is None:
+                continue
+            easy = "easy" if task in EASY_TASKS else "hard in the paper"
+            out.append(
+                f"- {task} ({easy}): crr_binary_max{suffix} {_fmt(a)} vs crr_binary{suffix} {_fmt(b)} "
+                f"(difference {a[0] - b[0]:+.1f}) — {'confirmed' if no_worse(a, b) else 'not confirmed'}"
+            )
+    out.append("\n**CWP helps or does no harm** (one model per seed, evaluated both ways):")
+    for task in tasks:
+        for cwp, nocwp in CWP_PAIRS:
+            a, b = stats.get((task, cwp)), stats.get((task, nocwp))
+            if a is None or b is None:
+                continue
+            out.append(
+                f"- {task}: {cwp} {_fmt(a)} vs {nocwp} {_fmt(b)} (difference {a[0] - b[0]:+.1f}) — "
+                f"{'confirmed' if no_worse(a, b) else 'not confirmed'}"
+            )
+    out.append("\n**K-step returns hurt** (crr_binary_max_kstep5 vs crr_binary_max):")
+    for task in tasks:
+        a, b = stats.get((task, "crr_binary_max_kstep5")), stats.get((task, "crr_binary_max"))
+        if a is None or b is None:
+            continue
+        out.append(
+            f"- {task}: kstep5 {_fmt(a)} vs 1-step {_fmt(b)} (difference {a[0] - b[0]:+.1f}) — "
+            f"{'confirmed' if a[0] < b[0] else 'not confirmed'}"
+        )
+    out.append("\n**sb3_crr vs d3rlpy_crr** (ratio of mean scores; d3rlpy's CRR is configured as binary max, no CWP):")
+    for task in tasks:
+        d3 = stats.get((task, "d3rlpy_crr"))
+        if d3 is None:
+            continue
+        parts = []
+        for name in ("crr_binary_max_nocwp", "crr_binary_max"):
+            ours = stats.get((task, name))
+            if ours is not None:
+                parts.append(f"{name} {_fmt(ours)} / d3rlpy_crr {_fmt(d3)} = ×{ours[0] / d3[0]:.2f}")
+        crr = [(stats[(task, p)][0], p) for p in CRR_PRESETS if (task, p) in stats]
+        if crr:
+            best, name = max(crr)
+            parts.append(f"best sb3_crr column (`{name}`) ×{best / d3[0]:.2f}")
+        out.append(f"- {task}: " + "; ".join(parts))
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------- plots
+def _curves(rows: Sequence[dict[str, Any]], task: str, preset: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    by_step: dict[int, list[float]] = defaultdict(list)
+    for row in rows:
+        if row["task"] == task and row["preset"] == preset:
+            by_step[row["step"]].append(row["mean_return"])
+    steps = np.array(sorted(by_step))
+    values = [np.asarray(by_step[s]) for s in steps]
+    return steps, np.array([v.mean() for v in values]), np.array([v.std() for v in values])
+
+
+def _plot_curves(ax: Any, rows: Sequence[dict[str, Any]], task: str, presets: Sequence[str]) -> None:
+    for preset in presets:
+        steps, mean, std = _curves(rows, task, preset)
+        if len(steps) == 0:
+            continue
+        (line,) = ax.plot(steps, mean, marker="o", label=preset)
+        ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    ax.axhline(dataset_returns(rows)[task][0], color="grey", linestyle="--", linewidth=1, label="dataset mean")
+    ax.set_title(task)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("return")
+
+
+def write_plots(rows: Sequence[dict[str, Any]], out: pathlib.Path, agg: dict[str, Any]) -> list[str]:
+    """
+    Write the PNG plots into ``out``.
+
+    :param rows: the CSV rows
+    :param out: the folder
+    :param agg: the output of ``aggregate``
+    :return: the file names written
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stats = summary(rows)
+    tasks = _ordered({row["task"] for row in rows}, TASK_ORDER)
+    presets = _ordered({row["preset"] for row in rows}, PRESET_ORDER)
+    written = []
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        _plot_curves(ax, rows, task, presets)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle("Learning curves: mean over seeds of each snapshot's return, band ± std over seeds")
+    fig.tight_layout()
+    fig.savefig(out / "learning_curves.png", dpi=110)
+    plt.close(fig)
+    written.append("learning_curves.png")
+
+    pairs = [(cwp, nocwp) for cwp, nocwp in CWP_PAIRS if any((t, cwp) in stats and (t, nocwp) in stats for t in tasks)]
+    if pairs:
+        fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+        for ax, task in zip(axes[0], tasks):
+            x = np.arange(len(pairs))
+            for offset, index, label in ((-0.2, 1, "without CWP"), (0.2, 0, "with CWP")):
+                values = [stats.get((task, pair[index]), (np.nan, np.nan, 0)) for pair in pairs]
+                ax.bar(x + offset, [v[0] for v in values], 0.4, yerr=[v[1] for v in values], capsize=3, label=label)
+            ax.set_xticks(x, [cwp for cwp, _ in pairs], rotation=20, fontsize=8)
+            ax.set_title(task)
+            ax.set_ylabel("best-snapshot return")
+        axes[0][0].legend(fontsize=8)
+        fig.suptitle("CWP ablation (like figure 7): the same models acting with and without CWP")
+        fig.tight_layout()
+        fig.savefig(out / "cwp_ablation.png", dpi=110)
+        plt.close(fig)
+        written.append("cwp_ablation.png")
+
+    if "crr_binary_max_kstep5" in presets:
+        fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+        for ax, task in zip(axes[0], tasks):
+            _plot_curves(ax, rows, task, ["crr_binary_max", "crr_binary_max_kstep5"])
+        axes[0][0].legend(fontsize=8)
+        fig.suptitle("K-step ablation (like figure 5): 1-step vs 5-step advantage, binary max, CWP")
+        fig.tight_layout()
+        fig.savefig(out / "kstep_ablation.png", dpi=110)
+        plt.close(fig)
+        written.append("kstep_ablation.png")
+
+    binary = [row for row in rows if not math.isnan(row["weight_nonzero"])]
+    if binary:
+        fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+        for ax, task in zip(axes[0], tasks):
+            for preset in _ordered({row["preset"] for row in binary}, PRESET_ORDER):
+                points = [
+                    (row["weight_nonzero"], row["mean_return"])
+                    for row in binary
+                    if row["task"] == task and row["preset"] == preset
+                ]
+                if points:
+                    ax.scatter(*zip(*points), label=preset, s=18, alpha=0.8)
+            ax.set_title(task)
+            ax.set_xlabel("fraction of dataset actions kept by the binary filter")
+            ax.set_ylabel("snapshot return")
+        axes[0][-1].legend(fontsize=7)
+        fig.suptitle("Binary filter's kept fraction vs return, one point per snapshot (like figure 6)")
+        fig.tight_layout()
+        fig.savefig(out / "weight_fraction.png", dpi=110)
+        plt.close(fig)
+        written.append("weight_fraction.png")
+
+    if agg:
+        names = _ordered(list(agg), PRESET_ORDER)
+        fig, axes = plt.subplots(1, 2, figsize=(10, 0.45 * len(names) + 1.5))
+        for k, (ax, title) in enumerate(zip(axes, ("IQM (higher is better)", "Optimality gap (lower is better)"))):
+            for i, name in enumerate(names):
+                point, interval = agg[name]
+                ax.plot([interval[0][k], interval[1][k]], [i, i], linewidth=6, alpha=0.5)
+                ax.plot([point[k]], [i], "k|", markersize=12)
+            ax.set_yticks(range(len(names)), names if k == 0 else [""] * len(names))
+            ax.set_title(title)
+            ax.set_xlabel("normalised score (0: dataset mean, 1: dataset's best episode)")
+        fig.suptitle("Aggregate over tasks and seeds, 95% stratified-bootstrap CIs")
+        fig.tight_layout()
+        fig.savefig(out / "aggregate.png", dpi=110)
+        plt.close(fig)
+        written.append("aggregate.png")
+    return written
+
+
+# ---------------------------------------------------------------------------------------------------- all of it
+def budgets(rows: Sequence[dict[str, Any]]) -> str:
+    """:return: a line per distinct budget in the rows (gradient steps, snapshot interval, episodes, batch)"""
+    seen = sorted({(row["total_steps"], row["snapshot_interval"], row["n_episodes"], row["batch_size"]) for row in rows})
+    return "\n".join(
+        f"- {steps} gradient steps per run, a snapshot every {interval} steps ({steps // interval} snapshots), "
+        f"{episodes} evaluation episodes per snapshot, batch {batch}"
+        for steps, interval, episodes, batch in seen
+    )
+
+
+def write_report(out: pathlib.Path, csv_name: str = "results.csv") -> str:
+    """
+    Write ``table.md`` (table, budgets, aggregate statistics, findings) and the plots next to the CSV.
+
+    :param out: the results folder, holding ``results.csv``
+    :param csv_name: the CSV's name in ``out``
+    :return: the text of ``table.md``
+    """
+    out = pathlib.Path(out)
+    rows = load(out / csv_name)
+    if not rows:
+        raise ValueError(f"{out / csv_name} holds no rows")
+    agg, backend = aggregate(rows)
+    plots = write_plots(rows, out, agg)
+    times = defaultdict(list)
+    for row in rows:
+        if row["step"] == row["total_steps"]:
+            times[row["run"]].append((row["train_time_s"], row["wall_time_s"], row["total_steps"]))
+    lines = [
+        "# CRR on our data: the paper's table 5 layout",
+        "",
+        "Best-snapshot return (appendix A.2: a seed's score is its best snapshot's mean return), mean ± std over seeds "
+        "(population std). Best of each row in **bold**. A preset and its `_nocwp` twin are **one trained model**, "
+        "evaluated at every snapshot both with CWP (the preset) and without (`_nocwp`).",
+        "",
+        markdown_table(rows),
+        "Budgets:",
+        "",
+        budgets(rows),
+        "",
+        "## Aggregate over tasks",
+        "",
+        f"Scores normalised per task by its dataset: 0 = the dataset's mean episode return, 1 = its best episode. "
+        f"IQM and optimality gap (γ = 1) with 95% stratified-bootstrap intervals; backend: {backend}.",
+        "",
+        "| preset | IQM | 95% CI | optimality gap | 95% CI |",
+        "|---|---|---|---|---|",
+    ]
+    for name in _ordered(list(agg), PRESET_ORDER):
+        point, interval = agg[name]
+        lines.append(
+            f"| {name} | {point[0]:.3f} | [{interval[0][0]:.3f}, {interval[1][0]:.3f}] | {point[1]:.3f} | "
+            f"[{interval[0][1]:.3f}, {interval[1][1]:.3f}] |"
+        )
+    lines += ["", "## The paper's findings on these numbers", "", findings(rows), "## Time per run", ""]
+    lines += [
+        "| run | runs | training s (mean) | wall s incl. evaluation (mean) | gradient steps/s |",
+        "|---|---|---|---|---|",
+    ]
+    for run in _ordered(list(times), PRESET_ORDER):
+        train, wall, steps = (np.array(v, dtype=float) for v in zip(*times[run]))
+        lines.append(f"| {run} | {len(train)} | {train.mean():.0f} | {wall.mean():.0f} | {(steps / train).mean():.0f} |")
+    lines += ["", "Plots: " + ", ".join(f"[{name}]({name})" for name in plots), ""]
+    text = "\n".join(lines)
+    (out / "table.md").write_text(text)
+    return text
+
+
+if __name__ == "__main__":
+    print(write_report(pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "benchmarks/results/paper_tables")))

@@ -1,0 +1,166 @@
+"""The paper-tables benchmark: CSV → table arithmetic, preset grouping, and a tiny grid end to end (local and Ray)."""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+BENCHMARKS = pathlib.Path(__file__).resolve().parent.parent / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+
+import paper_tables  # noqa: E402
+import report  # noqa: E402
+
+from sb3_crr.datasets import OfflineDataset, write_npz  # noqa: E402
+
+
+def _row(preset: str, task: str, seed: int, step: int, mean: float, weight: float = math.nan) -> dict:
+    return {
+        "preset": preset,
+        "task": task,
+        "seed": seed,
+        "step": step,
+        "mean_return": mean,
+        "std_return": 0.0,
+        "n_episodes": 5,
+        "weight_nonzero": weight,
+        "mode": "cwp",
+        "run": preset.removesuffix("_nocwp"),
+        "env_id": "x",
+        "dataset": "x",
+        "dataset_mean_return": 10.0,
+        "dataset_max_return": 110.0,
+        "dataset_transitions": 100,
+        "total_steps": 2,
+        "snapshot_interval": 1,
+        "batch_size": 8,
+        "wall_time_s": 1.0,
+        "train_time_s": 0.5,
+    }
+
+
+def _made_up_rows() -> list[dict]:
+    rows = []
+    # bc: best snapshots 20, 40 -> mean 30, std 10; crr_binary: best snapshots 60, 80, 100 -> 80 ± 16.33
+    for seed, (first, second) in enumerate([(20.0, 5.0), (1.0, 40.0)]):
+        rows += [_row("bc", "walker-walk", seed, 1, first), _row("bc", "walker-walk", seed, 2, second)]
+    for seed, best in enumerate([60.0, 80.0, 100.0]):
+        rows += [
+            _row("crr_binary", "walker-walk", seed, 1, best - 50, 0.4),
+            _row("crr_binary", "walker-walk", seed, 2, best, 0.5),
+        ]
+        rows += [_row("crr_binary", "cartpole-swingup", seed, 2, 7.0)]
+        rows += [_row("bc", "cartpole-swingup", seed, 2, 7.0)]
+    return rows
+
+
+def test_table_arithmetic_and_bold(tmp_path: pathlib.Path) -> None:
+    rows = _made_up_rows()
+    stats = report.summary(rows)
+    assert stats[("walker-walk", "bc")] == (30.0, 10.0, 2)
+    mean, std, n = stats[("walker-walk", "crr_binary")]
+    assert (mean, n) == (80.0, 3) and std == pytest.approx(np.std([60, 80, 100]))
+    table = report.markdown_table(rows)
+    lines = table.splitlines()
+    assert lines[0] == "| task | bc | crr_binary | dataset mean (max) |"
+    cartpole, walker = lines[2], lines[3]  # the paper's task order
+    assert walker.startswith("| walker-walk |")
+    assert "| 30.0 ± 10.0 (2 seeds) |" in walker and "**80.0 ± 16.3**" in walker and "10.0 (110.0)" in walker
+    assert cartpole.count("**7.0 ± 0.0**") == 2  # a tie is bold twice
+
+    # the CSV round trip and the whole report (table, aggregates, findings, plots) on the made-up rows
+    paper_tables.append_rows(tmp_path / "results.csv", rows)
+    assert paper_tables.done_keys(tmp_path / "results.csv") == {
+        (run, task, seed) for run in ("bc", "crr_binary") for task in ("walker-walk", "cartpole-swingup") for seed in (0, 1, 2)
+    } - {("bc", "walker-walk", 2)}
+    text = report.write_report(tmp_path)
+    assert "**80.0 ± 16.3**" in text and "CRR ≫ BC" in text
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0 and (tmp_path / "weight_fraction.png").exists()
+
+
+def test_aggregates() -> None:
+    scores = np.arange(8, dtype=float).reshape(4, 2)  # 0..7: IQM is the mean of 2..5
+    assert report.iqm(scores) == pytest.approx(3.5)
+    assert report.optimality_gap(np.array([[0.5, 1.5]])) == pytest.approx(0.25)
+    rows = _made_up_rows()
+    normalised, tasks = report.normalised_scores(rows)
+    assert tasks == ["cartpole-swingup", "walker-walk"] and normalised["bc"].shape == (2, 2)  # seeds on every task
+    assert normalised["crr_binary"][:, 1] == pytest.approx([0.5, 0.7, 0.9])
+    points, intervals = report._numpy_interval_estimates(normalised, lambda x: np.array([report.iqm(x)]), reps=50)
+    assert intervals["crr_binary"][0][0] <= points["crr_binary"][0] <= intervals["crr_binary"][1][0]
+
+
+def test_group_presets_trains_cwp_twins_once() -> None:
+    runs = paper_tables.group_presets(["crr_binary_max", "crr_binary_max_nocwp", "bc", "crr_binary_max_kstep5", "d3rlpy_crr"])
+    assert [run for run, _, _ in runs] == ["crr_binary_max", "bc", "crr_binary_max_kstep5", "d3rlpy_crr"]
+    assert runs[0][1] == (("crr_binary_max", "cwp"), ("crr_binary_max_nocwp", "deterministic"))
+    assert "cwp" not in runs[0][2] and runs[2][2]["k_step"] == 5
+    assert paper_tables.parse_task("p=Pendulum-v1:/tmp/d.npz") == ("p", "Pendulum-v1", "/tmp/d.npz")
+
+
+@pytest.fixture(scope="module")
+def pendulum_dataset(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    rng = np.random.default_rng(0)
+    episodes, length = 2, 50
+    observations = rng.normal(size=(episodes * (length + 1), 3)).astype(np.float32)
+    actions = rng.uniform(-2, 2, size=(episodes * length, 1)).astype(np.float32)
+    rewards = rng.uniform(-5, 0, size=episodes * length)
+    truncations = np.zeros(episodes * length, dtype=bool)
+    truncations[length - 1 :: length] = True
+    dataset = OfflineDataset(observations, actions, rewards, np.zeros_like(truncations), truncations)
+    path = tmp_path_factory.mktemp("data") / "pendulum.npz"
+    write_npz(dataset, path)
+    return path
+
+
+def _tiny_grid(dataset: pathlib.Path, presets: list[str], tasks: list[str] | None = None) -> list[paper_tables.RunSpec]:
+    protocol = paper_tables.Protocol(total_steps=4, snapshot_interval=2, n_episodes=1, batch_size=8, n_eval_envs=1)
+    tasks = tasks or [f"pendulum=Pendulum-v1:{dataset}"]
+    return paper_tables.make_grid(presets, [paper_tables.parse_task(t) for t in tasks], [0], protocol)
+
+
+def test_local_grid_reports_a_crash_and_goes_on(pendulum_dataset: pathlib.Path, tmp_path: pathlib.Path) -> None:
+    # the Pendulum dataset does not fit MountainCarContinuous (3 vs 2 observation features): that run crashes
+    grid = _tiny_grid(
+        pendulum_dataset,
+        ["bc"],
+        [f"pendulum=Pendulum-v1:{pendulum_dataset}", f"bad=MountainCarContinuous-v0:{pendulum_dataset}"],
+    )
+    lines: list[str] = []
+    outcomes = paper_tables.run_grid(grid, tmp_path / "results.csv", backend="local", log=lines.append)
+    assert [o["error"] is None for o in outcomes] == [True, False]
+    assert "DatasetError" in outcomes[1]["error"] and any("failed" in line for line in lines)
+    rows = report.load(tmp_path / "results.csv")
+    assert [(r["task"], r["step"]) for r in rows] == [("pendulum", 2), ("pendulum", 4)]
+
+
+def test_two_run_grid_on_local_ray(pendulum_dataset: pathlib.Path, tmp_path: pathlib.Path) -> None:
+    pytest.importorskip("ray")
+    csv_path = tmp_path / "results.csv"
+    grid = _tiny_grid(pendulum_dataset, ["crr_binary", "crr_binary_nocwp", "bc"])
+    assert len(grid) == 2  # crr_binary and its _nocwp twin are one run
+    lines: list[str] = []
+    outcomes = paper_tables.run_grid(grid, csv_path, backend="ray", num_cpus=2, log=lines.append)
+    assert all(o["error"] is None for o in outcomes), [o["error"] for o in outcomes]
+    assert any(line.startswith("[2/2]") for line in lines)
+    rows = report.load(csv_path)
+    assert sorted({(r["preset"], r["step"]) for r in rows}) == [
+        ("bc", 2),
+        ("bc", 4),
+        ("crr_binary", 2),
+        ("crr_binary", 4),
+        ("crr_binary_nocwp", 2),
+        ("crr_binary_nocwp", 4),
+    ]
+    crr = [r for r in rows if r["preset"].startswith("crr_binary")]
+    assert all(0.0 <= r["weight_nonzero"] <= 1.0 for r in crr)
+    assert all(math.isnan(r["weight_nonzero"]) for r in rows if r["preset"] == "bc")
+    assert {r["mode"] for r in crr} == {"cwp", "deterministic"}
+    assert all(r["dataset_transitions"] == 100 for r in rows)
+    # rerunning skips what is in the CSV
+    assert paper_tables.run_grid(grid, csv_path, backend="ray", num_cpus=2, log=lines.append) == []
+    assert len(report.load(csv_path)) == len(rows)
