@@ -2,6 +2,8 @@ import numpy as np
 import pytest
 import torch as th
 from conftest import make_dataset
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sb3_crr import OfflineDataset, OfflineReplayBuffer
 
@@ -100,3 +102,24 @@ def test_dict_observations():
 def test_invalid_n_step():
     with pytest.raises(ValueError, match="n_step"):
         OfflineReplayBuffer(make_dataset(), n_step=0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 6), min_size=1, max_size=6),
+    terminal=st.lists(st.booleans(), min_size=6, max_size=6),
+    n_step=st.integers(1, 4),
+)
+def test_random_episode_layouts_sample_within_episodes_with_right_bootstrap(lengths, terminal, n_step):
+    terminated = terminal[: len(lengths)]
+    buffer = OfflineReplayBuffer(_dataset_with_ids(lengths, terminated), gamma=0.9, n_step=n_step)
+    samples = buffer.get(th.arange(len(buffer)))
+    obs, next_obs = samples.observations, samples.next_observations
+    assert th.equal(obs[:, 0], next_obs[:, 0]), "a transition crosses an episode boundary"
+    episode, step = obs[:, 0].long(), obs[:, 1].long()
+    length = th.tensor(lengths)[episode]
+    k = th.clamp(length - step, max=n_step)
+    assert th.equal(next_obs[:, 1].long(), step + k)
+    ends_in_terminal = (step + k == length) & th.tensor(terminated)[episode]
+    assert th.equal(samples.dones.squeeze(1).bool(), ends_in_terminal)
+    assert th.allclose(samples.discounts.squeeze(1), 0.9 ** k.float())
