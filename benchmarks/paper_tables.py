@@ -104,7 +104,7 @@ def protocol_from_args(args: argparse.Namespace) -> Protocol:
             batch_size=1024,
             n_eval_envs=args.n_eval_envs,
         )
-    return Protocol(args.steps, args.snapshot_interval, args.n_episodes, args.batch_size, args.n_eval_envs)
+    return Protocol(args.steps or 3000, args.snapshot_interval, args.n_episodes, args.batch_size, args.n_eval_envs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -479,8 +479,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--tasks", nargs="+", default=list(TASKS), help=f"names in {sorted(TASKS)} or NAME=ENV_ID:DATASET")
     run.add_argument("--presets", nargs="+", default=DEFAULT_PRESETS)
     run.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    run.add_argument("--protocol", choices=["paper", "custom"], default="custom", help="paper: A.2's values")
-    run.add_argument("--steps", type=int, default=3000, help="gradient steps per run")
+    run.add_argument(
+        "--protocol",
+        choices=["paper", "custom"],
+        default="custom",
+        help="paper: A.2's values (a snapshot every 50,000 steps, 300 episodes each) and batch 1024; custom: the options",
+    )
+    run.add_argument("--steps", type=int, default=None, help="gradient steps per run (default 3000; paper: 1M)")
     run.add_argument("--snapshot-interval", type=int, default=1000, help="gradient steps between snapshots")
     run.add_argument("--n-episodes", type=int, default=5, help="episodes per snapshot")
     run.add_argument("--batch-size", type=int, default=256)

@@ -355,7 +355,7 @@ def write_plots(rows: Sequence[dict[str, Any]], out: pathlib.Path, agg: dict[str
     for ax, task in zip(axes[0], tasks):
         _plot_curves(ax, rows, task, presets)
     axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
-    fig.suptitle("Learning curves: mean over seeds of each snapshot's return, band ± std over seeds")
+    fig.suptitle("Learning curves (mean over seeds, band ± std)")
     fig.tight_layout()
     fig.savefig(out / "learning_curves.png", dpi=110)
     plt.close(fig)
@@ -433,12 +433,14 @@ def write_plots(rows: Sequence[dict[str, Any]], out: pathlib.Path, agg: dict[str
 
 # ---------------------------------------------------------------------------------------------------- all of it
 def budgets(rows: Sequence[dict[str, Any]]) -> str:
-    """:return: a line per distinct budget in the rows (gradient steps, snapshot interval, episodes, batch)"""
-    seen = sorted({(row["total_steps"], row["snapshot_interval"], row["n_episodes"], row["batch_size"]) for row in rows})
+    """:return: a line per task and distinct budget (gradient steps, snapshot interval, episodes, batch)"""
+    seen: dict[tuple[int, int, int, int], set[str]] = defaultdict(set)
+    for row in rows:
+        seen[(row["total_steps"], row["snapshot_interval"], row["n_episodes"], row["batch_size"])].add(row["task"])
     return "\n".join(
-        f"- {steps} gradient steps per run, a snapshot every {interval} steps ({steps // interval} snapshots), "
-        f"{episodes} evaluation episodes per snapshot, batch {batch}"
-        for steps, interval, episodes, batch in seen
+        f"- {', '.join(_ordered(seen[key], TASK_ORDER))}: {key[0]} gradient steps per run, a snapshot every {key[1]} "
+        f"steps ({key[0] // key[1]} snapshots), {key[2]} evaluation episodes per snapshot, batch {key[3]}"
+        for key in sorted(seen)
     )
 
 
@@ -456,10 +458,10 @@ def write_report(out: pathlib.Path, csv_name: str = "results.csv") -> str:
         raise ValueError(f"{out / csv_name} holds no rows")
     agg, backend = aggregate(rows)
     plots = write_plots(rows, out, agg)
-    times = defaultdict(list)
+    times: dict[tuple[str, str], dict[int, tuple[float, float, int]]] = defaultdict(dict)
     for row in rows:
-        if row["step"] == row["total_steps"]:
-            times[row["run"]].append((row["train_time_s"], row["wall_time_s"], row["total_steps"]))
+        if row["step"] == row["total_steps"]:  # one entry per run, whatever the number of presets it evaluates
+            times[(row["run"], row["task"])][row["seed"]] = (row["train_time_s"], row["wall_time_s"], row["total_steps"])
     lines = [
         "# CRR on our data: the paper's table 5 layout",
         "",
@@ -488,12 +490,19 @@ def write_report(out: pathlib.Path, csv_name: str = "results.csv") -> str:
         )
     lines += ["", "## The paper's findings on these numbers", "", findings(rows), "## Time per run", ""]
     lines += [
-        "| run | runs | training s (mean) | wall s incl. evaluation (mean) | gradient steps/s |",
-        "|---|---|---|---|---|",
+        "Wall time on a 2-core machine shared with other jobs (1 torch thread per run); training time excludes the "
+        "evaluations.",
+        "",
+        "| run | task | runs | training s (mean) | wall s incl. evaluation (mean) | gradient steps/s |",
+        "|---|---|---|---|---|---|",
     ]
-    for run in _ordered(list(times), PRESET_ORDER):
-        train, wall, steps = (np.array(v, dtype=float) for v in zip(*times[run]))
-        lines.append(f"| {run} | {len(train)} | {train.mean():.0f} | {wall.mean():.0f} | {(steps / train).mean():.0f} |")
+    tasks = _ordered({task for _, task in times}, TASK_ORDER)
+    for task in tasks:
+        for run in _ordered([run for run, t in times if t == task], PRESET_ORDER):
+            train, wall, steps = (np.array(v, dtype=float) for v in zip(*times[(run, task)].values()))
+            lines.append(
+                f"| {run} | {task} | {len(train)} | {train.mean():.0f} | {wall.mean():.0f} | {(steps / train).mean():.0f} |"
+            )
     lines += ["", "Plots: " + ", ".join(f"[{name}]({name})" for name in plots), ""]
     text = "\n".join(lines)
     (out / "table.md").write_text(text)

@@ -106,7 +106,7 @@ def test_group_presets_trains_cwp_twins_once() -> None:
 def pendulum_dataset(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     rng = np.random.default_rng(0)
     episodes, length = 2, 50
-    observations = rng.normal(size=(episodes * (length + 1), 3)).astype(np.float32)
+    observations = rng.uniform(-1, 1, size=(episodes * (length + 1), 3)).astype(np.float32)
     actions = rng.uniform(-2, 2, size=(episodes * length, 1)).astype(np.float32)
     rewards = rng.uniform(-5, 0, size=episodes * length)
     truncations = np.zeros(episodes * length, dtype=bool)
