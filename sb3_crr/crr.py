@@ -23,7 +23,7 @@ from stable_baselines3.common.type_aliases import (
 
 from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
-from sb3_crr.datasets import OfflineDataset
+from sb3_crr.datasets import OfflineDataset, check_reward_support
 from sb3_crr.envs import make_env
 from sb3_crr.policies import CnnPolicy, CRRPolicy, MlpPolicy, MultiInputPolicy
 
@@ -119,8 +119,8 @@ class CRR(OffPolicyAlgorithm):
             raise ValueError("k_step, n_action_samples and target_update_interval must be >= 1")
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
-        if beta <= 0:
-            raise ValueError(f"beta must be > 0, got {beta}")
+        if beta <= 0 or reward_scale <= 0:
+            raise ValueError(f"beta and reward_scale must be > 0, got {beta} and {reward_scale}")
         super().__init__(
             policy,
             env,
@@ -164,11 +164,11 @@ class CRR(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
+        self.policy = self.policy.to(self.device)
         self.replay_buffer = None
         if self.dataset is not None:
             self._build_buffer(self.dataset)
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
-        self.policy = self.policy.to(self.device)
         if self.normalize_observations and self.replay_buffer is not None:
             self._set_observation_statistics()
         self._stats_sum = th.zeros(len(_STATS), device=self.device)
@@ -188,6 +188,10 @@ class CRR(OffPolicyAlgorithm):
         dataset = _channels_first(_load(dataset), self.observation_space)
         assert self.observation_space is not None and self.action_space is not None
         dataset.check_spaces(self.observation_space, self.action_space)
+        critic = self.policy.critic
+        if critic.distributional:  # warn when the values the rewards imply overflow the support (a scalar critic has none)
+            support = critic.support / self.reward_scale  # in the dataset's reward units
+            check_reward_support(dataset, self.gamma, float(support.min()), float(support.max()))
         self.replay_buffer = OfflineReplayBuffer(dataset, device=self.device, gamma=self.gamma)
         self.dataset = dataset
 

@@ -1,4 +1,5 @@
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ def test_learn_never_steps_the_env_and_counts_gradient_steps(env, dataset):
 
 @pytest.mark.parametrize("filter_", ["exp", "binary", "bc"])
 @pytest.mark.parametrize("advantage", ["mean", "max"])
-@pytest.mark.parametrize("critic", [dict(n_atoms=21, v_min=0.0, v_max=50.0), dict(n_atoms=1), dict(n_atoms=11, n_critics=2)])
+@pytest.mark.parametrize("critic", [dict(n_atoms=21, v_min=0.0, v_max=100.0), dict(n_atoms=1), dict(n_atoms=11, n_critics=2)])
 def test_every_variant_trains_without_nan(env, dataset, filter_, advantage, critic):
     model = tiny(env, dataset, filter=filter_, advantage=advantage, policy_kwargs=critic).learn(30)
     for param in model.policy.parameters():
@@ -152,3 +153,12 @@ def test_bad_keywords_are_rejected(env, dataset):
     for kwargs in (dict(filter="softmax"), dict(advantage="median"), dict(tau=0.0), dict(k_step=0)):
         with pytest.raises(ValueError):
             CRR("MlpPolicy", env, dataset=dataset, **kwargs)
+
+
+def test_rewards_beyond_the_critic_support_warn_with_a_support_that_fits(env, dataset):
+    with pytest.warns(UserWarning, match="v_max="):
+        tiny(env, dataset, policy_kwargs=dict(v_min=0.0, v_max=10.0))  # rewards up to 1 with gamma 0.99 need v_max >= 100
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tiny(env, dataset, reward_scale=0.1, policy_kwargs=dict(v_min=0.0, v_max=10.0))
+        tiny(env, dataset, policy_kwargs=dict(n_atoms=1))
