@@ -61,8 +61,9 @@ class CRR(OffPolicyAlgorithm):
     :param cwp: act with the Critic Weighted Policy (paper section 3.3; temperature ``beta``)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
     :param reward_scale: multiply rewards by this before the critic sees them
-    :param compile_step: ``torch.compile`` the step's forward pass (losses and statistics) at the first step; off by
-        default: it costs a compilation and pays only where benchmarks/results/speed.md says so
+    :param compile_step: ``torch.compile`` the step's forward pass (losses and statistics) at the first step. Off by
+        default: on CPU it costs 40-110 s of compilation and gives no speed-up (benchmarks/results/speed.md); measure
+        it with ``benchmarks/speed.py --compile`` before using it on a GPU
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``n_components``, ``n_atoms``, ``v_min``,
         ``v_max``, ``n_critics``, ...)
     :param tensorboard_log: log folder for TensorBoard
