@@ -229,82 +229,111 @@ def _fmt(stat: tuple[float, float, int] | None) -> str:
     return "—" if stat is None else f"{stat[0]:.1f} ± {stat[1]:.1f}"
 
 
+def compare(a: Sequence[float], b: Sequence[float], paired: bool = False) -> tuple[float, float, str]:
+    """
+    The difference of the mean seed scores ``a - b`` and its standard error; ``paired`` for the same seeds' models
+    (the CWP twins), where the SE is that of the per-seed differences.
+
+    :param a: seed scores of the first column (in seed order when paired)
+    :param b: seed scores of the second column
+    :param paired: compare seed by seed
+    :return: ``(difference, standard error, verdict)``, the verdict ``"better"`` / ``"worse"`` beyond 2 SE, else
+        ``"within noise"``
+    """
+    a_arr, b_arr = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    diff = float(a_arr.mean() - b_arr.mean())
+    if paired and len(a_arr) == len(b_arr) and len(a_arr) > 1:
+        se = float(np.std(a_arr - b_arr, ddof=1) / np.sqrt(len(a_arr)))
+    else:
+        var_a = a_arr.var(ddof=1) / len(a_arr) if len(a_arr) > 1 else 0.0
+        var_b = b_arr.var(ddof=1) / len(b_arr) if len(b_arr) > 1 else 0.0
+        se = float(np.sqrt(var_a + var_b))
+    verdict = "better" if diff > 2 * se else "worse" if diff < -2 * se else "within noise"
+    return diff, se, verdict
+
+
 def findings(rows: Sequence[dict[str, Any]]) -> str:
     """
-    The paper's qualitative findings checked on these numbers, each confirmed or not per task.
+    The paper's qualitative findings checked on these numbers, per task.
 
-    A ">=" finding holds when the first mean is at least the second minus the larger of the two seed stds (no harm
-    within seed noise); CRR ≫ BC holds when the best CRR column beats BC by more than both stds and by 20%.
+    Each comparison gives the difference of the mean seed scores and its standard error (SE); a difference beyond
+    2 SE counts as a real one. "≫" is confirmed only by a real difference; "≥" / "no harm" is confirmed by a real
+    gain or a difference within noise, and refuted by a real loss; "hurts" is confirmed by a real loss only.
 
     :param rows: the CSV rows
     :return: markdown bullet lists
     """
+    scores = seed_scores(rows)
     stats = summary(rows)
     tasks = _ordered({task for task, _ in stats}, TASK_ORDER)
     data = dataset_returns(rows)
     out = []
 
-    def no_worse(a: tuple[float, float, int], b: tuple[float, float, int]) -> bool:
-        return a[0] >= b[0] - max(a[1], b[1])
+    def line(task: str, a: str, b: str, wanted: str, paired: bool = False) -> str | None:
+        if (task, a) not in scores or (task, b) not in scores:
+            return None
+        if paired:
+            seeds = sorted(set(scores[(task, a)]) & set(scores[(task, b)]))
+            xa, xb = [scores[(task, a)][s] for s in seeds], [scores[(task, b)][s] for s in seeds]
+        else:
+            xa, xb = list(scores[(task, a)].values()), list(scores[(task, b)].values())
+        diff, se, verdict = compare(xa, xb, paired)
+        ok = {
+            "better": verdict == "better",
+            "no worse": verdict != "worse",
+            "worse": verdict == "worse",
+        }[wanted]
+        if ok:
+            word = "confirmed" + (" (within noise)" if verdict == "within noise" else "")
+        elif verdict != "within noise":
+            word = f"not confirmed ({verdict})"
+        else:
+            expected = (diff > 0) if wanted == "better" else (diff < 0)
+            word = "not confirmed (" + ("in the expected direction, " if expected else "") + "within noise)"
+        ratio = f", ×{stats[(task, a)][0] / stats[(task, b)][0]:.2f}" if stats[(task, b)][0] > 0 else ""
+        return (
+            f"- {task}: `{a}` {_fmt(stats[(task, a)])} vs `{b}` {_fmt(stats[(task, b)])}: "
+            f"{diff:+.1f} ± {se:.1f} (SE{', paired by seed' if paired else ''}{ratio}) — **{word}**"
+        )
 
     out.append("**CRR ≫ BC on mixed-quality data** (best CRR column vs `bc`):")
     for task in tasks:
-        bc = stats.get((task, "bc"))
-        crr = [(stats[(task, p)], p) for p in CRR_PRESETS if (task, p) in stats]
-        if bc is None or not crr:
-            continue
-        best, name = max(crr, key=lambda item: item[0][0])
-        ok = best[0] - bc[0] > max(best[1], bc[1]) and best[0] > 1.2 * bc[0]
-        ratio = best[0] / bc[0] if bc[0] else math.inf
-        out.append(
-            f"- {task}: `{name}` {_fmt(best)} vs bc {_fmt(bc)} (×{ratio:.2f}; dataset mean {data[task][0]:.1f}) — "
-            f"{'confirmed' if ok else 'not confirmed'}"
-        )
-    out.append("\n**Binary max ≥ binary on the easy tasks** (same acting mode):")
-    for task in tasks:
-        for suffix in ("", "_nocwp"):
-            a, b = stats.get((task, f"crr_binary_max{suffix}")), stats.get((task, f"crr_binary{suffix}"))
-            if a is None or b is None:
-                continue
-            easy = "easy" if task in EASY_TASKS else "hard in the paper"
-            out.append(
-                f"- {task} ({easy}): crr_binary_max{suffix} {_fmt(a)} vs crr_binary{suffix} {_fmt(b)} "
-                f"(difference {a[0] - b[0]:+.1f}) — {'confirmed' if no_worse(a, b) else 'not confirmed'}"
-            )
-    out.append("\n**CWP helps or does no harm** (one model per seed, evaluated both ways):")
-    for task in tasks:
-        for cwp, nocwp in CWP_PAIRS:
-            a, b = stats.get((task, cwp)), stats.get((task, nocwp))
-            if a is None or b is None:
-                continue
-            out.append(
-                f"- {task}: {cwp} {_fmt(a)} vs {nocwp} {_fmt(b)} (difference {a[0] - b[0]:+.1f}) — "
-                f"{'confirmed' if no_worse(a, b) else 'not confirmed'}"
-            )
-    out.append("\n**K-step returns hurt** (crr_binary_max_kstep5 vs crr_binary_max):")
-    for task in tasks:
-        a, b = stats.get((task, "crr_binary_max_kstep5")), stats.get((task, "crr_binary_max"))
-        if a is None or b is None:
-            continue
-        out.append(
-            f"- {task}: kstep5 {_fmt(a)} vs 1-step {_fmt(b)} (difference {a[0] - b[0]:+.1f}) — "
-            f"{'confirmed' if a[0] < b[0] else 'not confirmed'}"
-        )
-    out.append("\n**sb3_crr vs d3rlpy_crr** (ratio of mean scores; d3rlpy's CRR is configured as binary max, no CWP):")
-    for task in tasks:
-        d3 = stats.get((task, "d3rlpy_crr"))
-        if d3 is None:
-            continue
-        parts = []
-        for name in ("crr_binary_max_nocwp", "crr_binary_max"):
-            ours = stats.get((task, name))
-            if ours is not None:
-                parts.append(f"{name} {_fmt(ours)} / d3rlpy_crr {_fmt(d3)} = ×{ours[0] / d3[0]:.2f}")
         crr = [(stats[(task, p)][0], p) for p in CRR_PRESETS if (task, p) in stats]
         if crr:
-            best, name = max(crr)
-            parts.append(f"best sb3_crr column (`{name}`) ×{best / d3[0]:.2f}")
-        out.append(f"- {task}: " + "; ".join(parts))
+            text = line(task, max(crr)[1], "bc", "better")
+            if text:
+                out.append(text + f" (dataset mean {data[task][0]:.1f})")
+    out.append("\n**Binary max ≥ binary on the easy tasks** (same acting mode; the paper's easy tasks: cartpole, walker):")
+    for task in tasks:
+        for suffix in ("_nocwp", ""):
+            text = line(task, f"crr_binary_max{suffix}", f"crr_binary{suffix}", "no worse")
+            if text:
+                out.append(text + ("" if task in EASY_TASKS else " (a hard task in the paper)"))
+    out.append("\n**CWP helps or does no harm** (the same models, acting with and without CWP):")
+    for task in tasks:
+        for cwp, nocwp in CWP_PAIRS:
+            text = line(task, cwp, nocwp, "no worse", paired=True)
+            if text:
+                out.append(text)
+    out.append("\n**K-step returns hurt** (5-step vs 1-step advantage, binary max, CWP):")
+    for task in tasks:
+        text = line(task, "crr_binary_max_kstep5", "crr_binary_max", "worse")
+        if text:
+            out.append(text)
+    out.append(
+        "\n**sb3_crr ≥ d3rlpy_crr** (the mission's claim; ratio of mean scores, same data, gradient steps, batch and "
+        "256x256 networks; d3rlpy's CRR is configured as binary max and acts without CWP):"
+    )
+    for task in tasks:
+        for name in ("crr_binary_max_nocwp", "crr_binary_max"):
+            text = line(task, name, "d3rlpy_crr", "no worse")
+            if text:
+                out.append(text)
+        crr = [(stats[(task, p)][0], p) for p in CRR_PRESETS if (task, p) in stats]
+        if crr and (task, "d3rlpy_crr") in stats and max(crr)[1] not in ("crr_binary_max_nocwp", "crr_binary_max"):
+            text = line(task, max(crr)[1], "d3rlpy_crr", "no worse")
+            if text:
+                out.append(text + " (best sb3_crr column)")
     return "\n".join(out) + "\n"
 
 
