@@ -126,6 +126,8 @@ VARIANTS = [
 ]
 
 
+# v_max = 10 is below the values the rewards imply, on purpose: the projection's clipping at the top is compared too
+@pytest.mark.filterwarnings("ignore:rewards.*outside the critic's support")
 @pytest.mark.parametrize("policy_kwargs, filter_, advantage, max_grad_norm", VARIANTS)
 def test_optimised_step_matches_the_plain_reference(monkeypatch, policy_kwargs, filter_, advantage, max_grad_norm):
     dataset = make_dataset(n_episodes=4, length=50, obs_dim=3, action_dim=2)
