@@ -447,12 +447,12 @@ def write_plots(rows: Sequence[dict[str, Any]], out: pathlib.Path, agg: dict[str
         for k, (ax, title) in enumerate(zip(axes, ("IQM (higher is better)", "Optimality gap (lower is better)"))):
             for i, name in enumerate(names):
                 point, interval = agg[name]
-                ax.plot([interval[0][k], interval[1][k]], [i, i], linewidth=6, alpha=0.5)
+                ax.plot([interval[0][k], interval[1][k]], [i, i], linewidth=6, alpha=0.5, color=f"C{i % 10}")
                 ax.plot([point[k]], [i], "k|", markersize=12)
             ax.set_yticks(range(len(names)), names if k == 0 else [""] * len(names))
             ax.set_title(title)
-            ax.set_xlabel("normalised score (0: dataset mean, 1: dataset's best episode)")
-        fig.suptitle("Aggregate over tasks and seeds, 95% stratified-bootstrap CIs")
+            ax.set_xlabel("normalised score")
+        fig.suptitle("Aggregate over tasks and seeds, 95% bootstrap CIs (score 0: dataset mean, 1: its best episode)")
         fig.tight_layout()
         fig.savefig(out / "aggregate.png", dpi=110)
         plt.close(fig)
