@@ -14,7 +14,7 @@ CARTPOLE = "dm_control/cartpole-swingup-v0"
 
 # The main command's recipe: binary max (the paper's winner on the easy tasks of table 5, cartpole swingup
 # among them) with small networks and a batch that trains in a few minutes on 2 CPU cores.
-TRAIN_DEFAULTS = dict(steps=5_000, batch_size=256, learning_rate=3e-4, filter="binary", advantage="max", eval_episodes=10)
+TRAIN_DEFAULTS = dict(steps=20_000, batch_size=256, learning_rate=3e-4, filter="binary", advantage="max", eval_episodes=10)
 
 
 def _train(args: argparse.Namespace) -> None:
@@ -85,7 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--save", default=None, help="save the model to this path")
     train.add_argument("--device", default="auto")
-    train.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    train.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (0: torch's default). One is as fast as two for these small networks and does not "
+        "collapse when other processes share the cores",
+    )
     train.add_argument("--progress-bar", action="store_true")
     train.set_defaults(run=_train)
 
