@@ -60,7 +60,7 @@ def main() -> None:
         "# Learning check: CRR (binary max) against BC on the embedded cartpole-swingup dataset",
         "",
         f"Command: `python benchmarks/learning_check.py --steps {args.steps} --seeds {' '.join(map(str, args.seeds))} "
-        f"--episodes {args.episodes}`",
+        f"--episodes {args.episodes} --threads {args.threads}`",
         f"Budget: {args.steps} gradient steps, batch {TRAIN_DEFAULTS['batch_size']}, learning rate "
         f"{TRAIN_DEFAULTS['learning_rate']}, 256x256 networks, 5 mixture components, 21 atoms on [0, 100]; "
         f"{args.episodes} evaluation episodes (noise off) per seed.",
