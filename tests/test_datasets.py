@@ -267,3 +267,16 @@ def test_discrete_actions_outside_the_env_are_an_error_naming_actions():
     discrete.check_spaces(dataset.observation_space, spaces.Discrete(4))
     with pytest.raises(DatasetError, match=r"actions: .*Discrete\(3\).*\[0, 2\]"):
         discrete.check_spaces(dataset.observation_space, spaces.Discrete(3))
+
+
+def test_support_of_terminating_episodes_is_bounded_by_the_longest_episode():
+    dataset = make_dataset()
+    n = dataset.n_transitions
+    lengths = dataset.episode_lengths
+    terminations = np.zeros(n, bool)
+    terminations[np.cumsum(lengths) - 1] = True  # every episode terminates: nothing bootstraps past the data
+    terminated = OfflineDataset(dataset.observations, dataset.actions, np.ones(n), terminations, np.zeros(n, bool))
+    horizon = (1 - 0.9 ** int(lengths.max())) / (1 - 0.9)
+    assert implied_support(terminated, 0.9) == pytest.approx((0.0, horizon))
+    truncated = OfflineDataset(dataset.observations, dataset.actions, np.ones(n), np.zeros(n, bool), terminations)
+    assert implied_support(truncated, 0.9) == pytest.approx((0.0, 10.0))  # truncations bootstrap: infinite horizon

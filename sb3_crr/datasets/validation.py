@@ -9,7 +9,9 @@ from sb3_crr.datasets.dataset import OfflineDataset
 
 def implied_support(dataset: OfflineDataset, gamma: float) -> tuple[float, float]:
     """
-    The value range the rewards can produce: ``[min(0, r_min) / (1 - γ), max(0, r_max) / (1 - γ)]``.
+    The value range the rewards can produce: ``[min(0, r_min), max(0, r_max)]`` times the horizon factor
+    ``1 / (1 - γ)``; when every episode terminates (nothing bootstraps past the data), the factor is the finite
+    geometric sum ``(1 - γ^T) / (1 - γ)`` over the longest episode's ``T`` steps.
 
     :param dataset: the dataset
     :param gamma: discount factor, ``0 <= gamma < 1``
@@ -18,7 +20,10 @@ def implied_support(dataset: OfflineDataset, gamma: float) -> tuple[float, float
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma: {gamma} must lie in [0, 1) for a bounded value support.")
     r_min, r_max = float(dataset.rewards.min()), float(dataset.rewards.max())
-    return min(0.0, r_min) / (1.0 - gamma), max(0.0, r_max) / (1.0 - gamma)
+    horizon = 1.0 / (1.0 - gamma)
+    if dataset.episode_terminated.all():
+        horizon = (1.0 - gamma ** int(dataset.episode_lengths.max())) / (1.0 - gamma)
+    return min(0.0, r_min) * horizon, max(0.0, r_max) * horizon
 
 
 def check_reward_support(dataset: OfflineDataset, gamma: float, v_min: float, v_max: float) -> bool:
