@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -23,7 +22,7 @@ from stable_baselines3.common.type_aliases import (
 
 from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
-from sb3_crr.datasets import OfflineDataset, check_reward_support
+from sb3_crr.datasets import OfflineDataset, check_reward_support, embedded_dataset_path, load_dataset, load_embedded
 from sb3_crr.envs import make_env
 from sb3_crr.policies import CnnPolicy, CRRPolicy, MlpPolicy, MultiInputPolicy
 
@@ -186,7 +185,7 @@ class CRR(OffPolicyAlgorithm):
             self._set_observation_statistics()
 
     def _build_buffer(self, dataset: Any) -> None:
-        dataset = _channels_first(_load(dataset), self.observation_space)
+        dataset = _channels_first(load_dataset(dataset), self.observation_space)
         assert self.observation_space is not None and self.action_space is not None
         dataset.check_spaces(self.observation_space, self.action_space)
         critic = self.policy.critic
@@ -432,27 +431,12 @@ def _channels_first(dataset: OfflineDataset, observation_space: spaces.Space) ->
     return dataclasses.replace(dataset, observations=changed, observation_space=observation_space)
 
 
-def _load(dataset: Any) -> OfflineDataset:
-    if isinstance(dataset, OfflineDataset):
-        return dataset
-    try:
-        from sb3_crr.datasets import load_dataset
-    except ImportError:  # pragma: no cover - the readers module is optional at import time
-        if isinstance(dataset, (str, os.PathLike)):
-            return OfflineDataset.load(dataset)
-        raise TypeError(f"cannot read a dataset from {type(dataset).__name__}") from None
-    return load_dataset(dataset)
-
-
 def _default_dataset(env_id: str | None) -> OfflineDataset:
-    from sb3_crr.datasets import embedded_dataset_path
-
-    path = embedded_dataset_path(env_id) if env_id is not None else None
-    if path is None:
+    if env_id is None or embedded_dataset_path(env_id) is None:
         raise ValueError(
             f"CRR learns from a dataset and none was given for env {env_id!r}. Pass one with "
             "CRR(..., dataset=...): an OfflineDataset, a .npz/.hdf5 path, an SB3 replay buffer or a Minari id. "
             "Make one with `python -m sb3_crr collect --env <id> --out <path>`. The package embeds a dataset only "
             "for dm_control/cartpole-swingup-v0."
         )
-    return OfflineDataset.load(path)
+    return load_embedded(env_id)
