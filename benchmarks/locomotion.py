@@ -33,10 +33,16 @@ HERE = pathlib.Path(__file__).resolve().parent
 
 
 TASK = "rodent-run-gaps"
+RECURRENT_TASK = "rodent-run-gaps-lstm"  # the same data, recurrent agents (MultiInputLstmPolicy, 8-step windows)
 OUT = HERE / "results" / "locomotion"
 PRESETS = ("bc", "crr_exp_nocwp", "crr_binary_max_nocwp")
 LABELS = {"bc": "BC", "crr_exp_nocwp": "CRR exp (no CWP)", "crr_binary_max_nocwp": "CRR binary max (no CWP)"}
-# Table 7, "Rodent Gaps" (the paper's scale: RL Unplugged's replay of an online agent, 1000-step episodes).
+# (task, preset) -> the table's label: every preset feed-forward, then recurrent
+AGENTS = {(TASK, preset): LABELS[preset] for preset in PRESETS} | {
+    (RECURRENT_TASK, preset): "recurrent " + LABELS[preset] for preset in PRESETS
+}
+# Table 7, "Rodent Gaps" (the paper's scale: RL Unplugged's replay of an online agent, 1000-step episodes; the
+# paper's agents are recurrent).
 PAPER = {"bc": (463, 137), "crr_exp_nocwp": (941, 17), "crr_binary_max_nocwp": (368, 36)}
 EVAL_SEED = 10_000  # paper_tables evaluates seed s on envs seeded 10_000 + s
 
@@ -46,8 +52,12 @@ def run(args: argparse.Namespace) -> None:
     import torch as th
 
     th.set_num_threads(1)
-    protocol = paper_tables.Protocol(args.steps, args.snapshot_interval, args.n_episodes, args.batch_size, args.n_eval_envs)
-    grid = paper_tables.make_grid(list(PRESETS), [paper_tables.parse_task(TASK)], args.seeds, protocol)
+    grid = []
+    for task, batch_size in ((TASK, args.batch_size), (RECURRENT_TASK, args.sequence_batch_size)):
+        if task == TASK and args.agents == "recurrent" or task == RECURRENT_TASK and args.agents == "feedforward":
+            continue
+        protocol = paper_tables.Protocol(args.steps, args.snapshot_interval, args.n_episodes, batch_size, args.n_eval_envs)
+        grid += paper_tables.make_grid(list(PRESETS), [paper_tables.parse_task(task)], args.seeds, protocol)
     outcomes = paper_tables.run_grid(grid, args.out / "results.csv", backend="local")
     failed = [outcome["label"] for outcome in outcomes if outcome["error"] is not None]
     if failed:
@@ -92,24 +102,26 @@ def references(args: argparse.Namespace) -> None:
 
 def write_report(out: pathlib.Path) -> str:
     """``table.md`` and ``curves.png`` from ``results.csv`` and ``references.csv``."""
-    rows = [row for row in report.load(out / "results.csv") if row["task"] == TASK]
+    rows = [row for row in report.load(out / "results.csv") if (row["task"], row["preset"]) in AGENTS]
     scores = stats.seed_scores(rows)
     finals = {
-        preset: [row["mean_return"] for row in rows if row["preset"] == preset and row["step"] == row["total_steps"]]
-        for preset in PRESETS
+        agent: [
+            row["mean_return"] for row in rows if (row["task"], row["preset"]) == agent and row["step"] == row["total_steps"]
+        ]
+        for agent in AGENTS
     }
     refs = list(csv.DictReader((out / "references.csv").open())) if (out / "references.csv").exists() else []
     lines = [
         "| agent | best snapshot (A.2), mean ± SE over seeds | last snapshot, mean ± SE | seeds | paper, table 7 |",
         "|---|---|---|---|---|",
     ]
-    for preset in PRESETS:
-        best = list(scores.get((TASK, preset), {}).values())
+    for (task, preset), label in AGENTS.items():
+        best = list(scores.get((task, preset), {}).values())
         if not best:
             continue
         paper = PAPER[preset]
         lines.append(
-            f"| {LABELS[preset]} | {stats.format_mean_se(best)} | {stats.format_mean_se(finals[preset])} | {len(best)} "
+            f"| {label} | {stats.format_mean_se(best)} | {stats.format_mean_se(finals[task, preset])} | {len(best)} "
             f"| {paper[0]} ± {paper[1]} (std) |"
         )
     dataset_mean = rows[0]["dataset_mean_return"]
@@ -120,14 +132,17 @@ def write_report(out: pathlib.Path) -> str:
         for ref in refs
     ]
     lines += ["", "Comparisons of the best-snapshot scores (difference ± SE; beyond 2 SE a verdict):", ""]
-    bc = list(scores.get((TASK, "bc"), {}).values())
-    for preset in PRESETS[1:]:
-        crr = list(scores.get((TASK, preset), {}).values())
-        if min(len(crr), len(bc)) == 1:  # no standard error from one seed: no verdict
-            lines.append(f"- {LABELS[preset]} − BC: {np.mean(crr) - np.mean(bc):+.1f} (one seed: no verdict)")
-        elif crr and bc:
-            diff, se, verdict = stats.compare(crr, bc)
-            lines.append(f"- {LABELS[preset]} − BC: {diff:+.1f} ± {se:.1f} ({verdict})")
+    pairs = [((task, preset), (task, "bc")) for task in (TASK, RECURRENT_TASK) for preset in PRESETS[1:]]
+    pairs += [((RECURRENT_TASK, preset), (TASK, preset)) for preset in PRESETS]  # what memory adds
+    for first, second in pairs:
+        a, b = list(scores.get(first, {}).values()), list(scores.get(second, {}).values())
+        if not a or not b:
+            continue
+        if min(len(a), len(b)) == 1:  # no standard error from one seed: no verdict
+            lines.append(f"- {AGENTS[first]} − {AGENTS[second]}: {np.mean(a) - np.mean(b):+.1f} (one seed: no verdict)")
+        else:
+            diff, se, verdict = stats.compare(a, b)
+            lines.append(f"- {AGENTS[first]} − {AGENTS[second]}: {diff:+.1f} ± {se:.1f} ({verdict})")
     _plot(rows, refs, out / "curves.png")
     return "\n".join(lines) + "\n"
 
@@ -135,11 +150,15 @@ def write_report(out: pathlib.Path) -> str:
 def _plot(rows: list[dict[str, Any]], refs: list[dict[str, str]], path: pathlib.Path) -> None:
     with figure(path, 1, (6.5, 4), None, dpi=120) as axes:
         ax = axes[0]
-        for preset in PRESETS:
-            steps, mean, _ = report._curves(rows, TASK, preset)
-            by_step = [[row["mean_return"] for row in rows if row["preset"] == preset and row["step"] == s] for s in steps]
+        for (task, preset), label in AGENTS.items():
+            steps, mean, _ = report._curves(rows, task, preset)
+            if not len(steps):
+                continue
+            agent_rows = [row for row in rows if (row["task"], row["preset"]) == (task, preset)]
+            by_step = [[row["mean_return"] for row in agent_rows if row["step"] == s] for s in steps]
             se = np.array([stats.standard_error(values) if len(values) > 1 else 0.0 for values in by_step])
-            (line,) = ax.plot(steps, mean, marker="o", label=LABELS[preset])
+            style = "--" if task == RECURRENT_TASK else "-"
+            (line,) = ax.plot(steps, mean, marker="o", linestyle=style, label=label)
             ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.2)
         ax.axhline(rows[0]["dataset_mean_return"], color="grey", linestyle="--", linewidth=1, label="dataset mean")
         for ref, style in zip(refs[1:3], (":", "-.")):
@@ -158,7 +177,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     grid.add_argument("--steps", type=int, default=1000, help="gradient steps per run")
     grid.add_argument("--snapshot-interval", type=int, default=500)
     grid.add_argument("--n-episodes", type=int, default=5, help="episodes per snapshot")
-    grid.add_argument("--batch-size", type=int, default=64)
+    grid.add_argument("--batch-size", type=int, default=64, help="transitions per minibatch (feed-forward agents)")
+    grid.add_argument(
+        "--sequence-batch-size", type=int, default=8, help="8-step windows per minibatch (recurrent agents; 8 = 64 frames)"
+    )
+    grid.add_argument("--agents", choices=("all", "feedforward", "recurrent"), default="all")
     grid.add_argument("--n-eval-envs", type=int, default=5)
     refs = sub.add_parser("references", help="the scripted behaviours' returns")
     refs.add_argument("--episodes", type=int, default=10)

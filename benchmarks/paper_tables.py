@@ -61,6 +61,8 @@ TASKS: dict[str, tuple[str, str]] = {
     "walker-stand": ("dm_control/walker-stand-v0", str(HERE / "data" / "walker_stand.npz")),
     # table 7 from pixels; the dataset is rebuilt by the command in benchmarks/results/locomotion/README.md
     "rodent-run-gaps": ("dm_control/RodentRunGaps-v0", str(HERE / "data" / "rodent_run_gaps.npz")),
+    # the same data for recurrent agents (the batch size counts sequences there)
+    "rodent-run-gaps-lstm": ("dm_control/RodentRunGaps-v0", str(HERE / "data" / "rodent_run_gaps.npz")),
 }
 # CRR keywords a task needs besides the preset's: the policy and its pixel encoder on camera observations.
 TASK_RECIPES: dict[str, dict[str, Any]] = {
@@ -68,6 +70,13 @@ TASK_RECIPES: dict[str, dict[str, Any]] = {
         policy="MultiInputPolicy",
         learning_rate=3e-4,
         policy_kwargs=dict(net_arch=[256, 256], features_extractor_class=PixelEncoder),
+    ),
+    # the paper's table-7 agents are recurrent (A.4.2); windows of 8 steps and a 128-unit LSTM at a CPU's scale
+    "rodent-run-gaps-lstm": dict(
+        policy="MultiInputLstmPolicy",
+        learning_rate=3e-4,
+        sequence_length=8,
+        policy_kwargs=dict(net_arch=[256, 256], features_extractor_class=PixelEncoder, lstm_hidden_size=128),
     ),
 }
 D3RLPY_PRESETS = ("d3rlpy_crr", "d3rlpy_bc", "d3rlpy_bcq")
