@@ -33,7 +33,18 @@ from sb3_crr.policies.discrete import (
     DiscreteCRRPolicy,
     DiscreteMultiInputPolicy,
 )
-from sb3_crr.steps import SequenceInputs, StepInputs, sequence_inputs, transition_inputs
+from sb3_crr.steps import (
+    SEQUENCE_BATCH_SIZE,
+    TRANSITION_BATCH_SIZE,
+    SequenceInputs,
+    StepInputs,
+    is_recurrent,
+    per_step,
+    sequence_inputs,
+    sequence_settings,
+    td_target,
+    transition_inputs,
+)
 
 _DISCRETE_POLICIES: dict[type, type[DiscreteCRRPolicy]] = {
     MlpPolicy: DiscreteCRRPolicy,
@@ -196,10 +207,10 @@ class CRR(OfflineAlgorithm):
             raise ValueError(
                 f"compile_step must be True, False or a torch.compile mode {_COMPILE_MODES}, got {compile_step!r}"
             )
-        recurrent = _is_recurrent(self.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy)
-        sequence = _sequence_settings(recurrent, sequence_length, burn_in, sequence_period, compile_step)
+        recurrent = is_recurrent(policy, self.policy_aliases)
+        sequence = sequence_settings(recurrent, sequence_length, burn_in, sequence_period, compile_step)
         if batch_size is None:
-            batch_size = 128 if recurrent else 1024  # A.4.2: sequences, transitions
+            batch_size = SEQUENCE_BATCH_SIZE if recurrent else TRANSITION_BATCH_SIZE  # A.4.2
         super().__init__(
             policy,
             env,
@@ -424,7 +435,7 @@ class CRR(OfflineAlgorithm):
         :param noise: the step's policy draws for the prod(S) steps in order (torch's global RNG if None)
         """
         policy, critic, shape, mask = self.policy, self.policy.critic, step.rewards.shape, step.mask
-        target = self._td_target(step, None if noise is None else noise.target)
+        target = td_target(policy, step, None if noise is None else noise.target)
         logits = critic.head(step.features, step.actions)  # (n_critics, *S, n_atoms)
         critic_loss = losses.ensemble_critic_loss(logits, target, mask)
 
@@ -432,7 +443,7 @@ class CRR(OfflineAlgorithm):
         # policy samples go through the critic in one batched call that reuses the features of the critic step.
         with th.no_grad():
             draws = None if noise is None else noise.samples
-            samples = policy.clip_actions(_per_step(step.dist.sample(self.n_action_samples, draws=draws), shape))
+            samples = policy.clip_actions(per_step(step.dist.sample(self.n_action_samples, draws=draws), shape))
             q_samples = losses.ensemble_min(critic.values(critic.head(step.features.detach(), samples)))  # (m, *S)
             q_data = losses.ensemble_min(critic.values(logits.detach()))  # S
             adv = losses.advantage(q_data if q_estimate is None else q_estimate, q_samples, self.advantage)
@@ -441,19 +452,6 @@ class CRR(OfflineAlgorithm):
         actor_loss = losses.actor_loss(log_prob, weights, mask)
         spread = step.dist.entropy_proxy().detach().view(shape)
         return critic_loss, actor_loss, _stats(critic_loss, actor_loss, q_data, adv, weights, spread, mask)
-
-    @th.no_grad()
-    def _td_target(self, step: StepInputs, draws: MixtureDraws | None = None) -> th.Tensor:
-        """
-        Policy evaluation target (section 3): r + γ Z_target(s', a'), a' ~ π_target(·|s'), one sample (ref code);
-        projected onto the support ``(*S, n_atoms)`` for a categorical critic, ``S`` for a scalar one.
-        """
-        policy, critic = self.policy, self.policy.critic
-        next_actions = policy.clip_actions(_per_step(step.next_dist.sample(1, draws=draws)[0], step.rewards.shape))
-        target_logits = policy.critic_target.head(step.next_features, next_actions)  # (n_critics, *S, n_atoms)
-        if not critic.distributional:
-            return losses.scalar_td_target(policy.critic_target.values(target_logits), step.rewards, step.bootstrap)
-        return losses.categorical_td_target(th.softmax(target_logits, dim=-1), step.rewards, step.bootstrap, critic.support)
 
     def _bc_losses(self, data: Samples) -> tuple[th.Tensor, th.Tensor]:
         """Behaviour cloning without the critic: eq. 3 with f = 1; the summed loss and ``_STATS`` (critic's at 0)."""
@@ -521,16 +519,11 @@ class CRR(OfflineAlgorithm):
         returns, discounts, index = kstep
         horizon = unrolled.actor_hidden.shape[:2]  # (L + 1, B)
         dist = self.policy.actor.distribution(unrolled.actor_hidden.flatten(0, 1))
-        later = self.policy.clip_actions(_per_step(dist.sample(self.n_action_samples, draws=draws), horizon))  # (m, L+1, B, A)
+        later = self.policy.clip_actions(per_step(dist.sample(self.n_action_samples, draws=draws), horizon))  # (m, L+1, B, A)
         critic = self.policy.critic
         q_later = losses.ensemble_min(critic.values(critic.head(unrolled.critic_hidden.detach(), later)))  # (m, L + 1, B)
         q_bootstrap = q_later.gather(1, index[None].expand(q_later.shape[0], -1, -1))  # (m, L, B)
         return losses.kstep_return(returns, discounts, q_bootstrap)
-
-
-def _per_step(actions: th.Tensor, shape: tuple[int, ...] | th.Size) -> th.Tensor:
-    """``(..., N, A)`` actions of the ``N = prod(S)`` steps in order, viewed as ``(..., *S, A)``."""
-    return actions if len(shape) == 1 else actions.view(*actions.shape[:-2], *shape, actions.shape[-1])
 
 
 def _stats(
@@ -545,32 +538,3 @@ def _stats(
     """:return: the ``_STATS`` values of a step (means over its real steps ``S``), one tensor on the device."""
     per_step = (q_data, adv, weights, (weights > 0).to(weights.dtype), spread.detach())
     return th.stack([critic_loss.detach(), actor_loss.detach(), *(losses.masked_mean(value, mask) for value in per_step)])
-
-
-def _is_recurrent(policy: Any) -> bool:
-    return isinstance(policy, type) and issubclass(policy, RecurrentCRRPolicy)
-
-
-def _sequence_settings(
-    recurrent: bool, sequence_length: int | None, burn_in: int | None, period: int | None, compile_step: bool
-) -> tuple[int | None, int | None, int | None]:
-    """:return: ``(sequence_length, burn_in, sequence_period)`` with their defaults, checked against the policy."""
-    given = {"sequence_length": sequence_length, "burn_in": burn_in, "sequence_period": period}
-    if not recurrent:
-        if any(value is not None for value in given.values()):
-            names = ", ".join(name for name, value in given.items() if value is not None)
-            raise ValueError(
-                f"{names}: only recurrent policies train on sequences; use MlpLstmPolicy, CnnLstmPolicy or "
-                "MultiInputLstmPolicy, or drop them (a feed-forward policy trains on transitions)"
-            )
-        return None, None, None
-    if compile_step:
-        raise ValueError("compile_step is not supported with recurrent policies yet; drop it (compile_step=False)")
-    sequence_length = 40 if sequence_length is None else sequence_length
-    burn_in = 0 if burn_in is None else burn_in
-    period = 1 if period is None else period
-    if sequence_length < 1 or burn_in < 0 or period < 1:
-        raise ValueError(
-            f"sequence_length and sequence_period must be >= 1 and burn_in >= 0, got {sequence_length}, {period} and {burn_in}"
-        )
-    return sequence_length, burn_in, period

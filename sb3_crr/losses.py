@@ -350,22 +350,22 @@ def dpg_loss(actions: th.Tensor, dq_da: th.Tensor, clip: float | None = None) ->
 
 def gaussian_log_prob(actions: th.Tensor, mean: th.Tensor, std: th.Tensor) -> th.Tensor:
     """
-    :param actions: ``(..., B, A)``
-    :param mean: ``(B, A)``
-    :param std: ``(B, A)`` positive
-    :return: ``(..., B)`` log N(a; mean, diag(std²)) summed over action dimensions
+    :param actions: ``(..., *S, A)``
+    :param mean: ``(*S, A)``
+    :param std: ``(*S, A)`` positive
+    :return: ``(..., *S)`` log N(a; mean, diag(std²)) summed over action dimensions
     """
     _check("std", std, tuple(mean.shape))
-    if tuple(actions.shape[-2:]) != tuple(mean.shape):
-        raise ValueError(f"actions must have shape (..., {mean.shape[0]}, {mean.shape[1]}), got {tuple(actions.shape)}")
+    if tuple(actions.shape[actions.ndim - mean.ndim :]) != tuple(mean.shape):
+        raise ValueError(f"actions must have shape (..., {', '.join(map(str, mean.shape))}), got {tuple(actions.shape)}")
     z = (actions - mean) / std
     return (-0.5 * z.pow(2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(dim=-1)
 
 
 def gaussian_kl(mean_p: th.Tensor, std_p: th.Tensor, mean_q: th.Tensor, std_q: th.Tensor) -> th.Tensor:
     """
-    :param mean_p: ``(B, A)`` (and ``std_p``, ``mean_q``, ``std_q`` the same shape)
-    :return: ``(B,)`` KL(N(mean_p, std_p²) || N(mean_q, std_q²)) of diagonal Gaussians, summed over dimensions
+    :param mean_p: ``(*S, A)`` (and ``std_p``, ``mean_q``, ``std_q`` the same shape)
+    :return: ``S`` KL(N(mean_p, std_p²) || N(mean_q, std_q²)) of diagonal Gaussians, summed over dimensions
     """
     for name, tensor in (("std_p", std_p), ("mean_q", mean_q), ("std_q", std_q)):
         _check(name, tensor, tuple(mean_p.shape))
@@ -373,26 +373,29 @@ def gaussian_kl(mean_p: th.Tensor, std_p: th.Tensor, mean_q: th.Tensor, std_q: t
     return 0.5 * (ratio + ((mean_p - mean_q) / std_q).pow(2) - 1.0 - ratio.log()).sum(dim=-1)
 
 
-def mpo_e_step(q_samples: th.Tensor, temperature: th.Tensor, epsilon: float) -> tuple[th.Tensor, th.Tensor]:
+def mpo_e_step(
+    q_samples: th.Tensor, temperature: th.Tensor, epsilon: float, mask: th.Tensor | None = None
+) -> tuple[th.Tensor, th.Tensor]:
     """
     MPO's non-parametric E-step (Abdolmaleki et al. 2018): q(a|s) ∝ π_ref(a|s) exp(Q(s, a)/η) on N samples of π_ref,
     with the temperature η from the dual of the bound E_s KL(q || π_ref) < ε.
 
-    :param q_samples: ``(N, B)`` Q(s, a_j) for a_j ~ π_ref(·|s) (treated as constants)
+    :param q_samples: ``(N, *S)`` Q(s, a_j) for a_j ~ π_ref(·|s) (treated as constants)
     :param temperature: scalar η > 0, with gradient (the dual variable)
     :param epsilon: the KL bound ε
-    :return: the ``(N, B)`` weights of the samples (softmax over the N, no gradient) and the scalar dual loss
-        g(η) = η ε + η mean_s log mean_j exp(Q(s, a_j)/η)
+    :param mask: ``S``, 0 on padded steps (which then do not enter the expectation over states), or None
+    :return: the ``(N, *S)`` weights of the samples (softmax over the N, no gradient) and the scalar dual loss
+        g(η) = η ε + η mean_s log mean_j exp(Q(s, a_j)/η), the mean over the real steps
     """
-    if q_samples.ndim != 2 or temperature.ndim != 0:
+    if q_samples.ndim not in (2, 3) or temperature.ndim != 0:
         raise ValueError(
-            f"q_samples must have shape (N, B) and temperature be a scalar, got {tuple(q_samples.shape)} and "
-            f"{tuple(temperature.shape)}"
+            f"q_samples must have shape (N, B) or (N, T, B) and temperature be a scalar, got {tuple(q_samples.shape)} "
+            f"and {tuple(temperature.shape)}"
         )
     q_samples = q_samples.detach()
     weights = th.softmax(q_samples / temperature.detach(), dim=0)
-    log_mean_exp = th.logsumexp(q_samples / temperature, dim=0) - math.log(q_samples.shape[0])  # (B,)
-    return weights, temperature * epsilon + temperature * log_mean_exp.mean()
+    log_mean_exp = th.logsumexp(q_samples / temperature, dim=0) - math.log(q_samples.shape[0])  # S
+    return weights, temperature * epsilon + temperature * masked_mean(log_mean_exp, mask)
 
 
 def mpo_m_step(
@@ -402,28 +405,30 @@ def mpo_m_step(
     std: th.Tensor,
     reference_mean: th.Tensor,
     reference_std: th.Tensor,
+    mask: th.Tensor | None = None,
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
     MPO's M-step with the decoupled KL constraints (Abdolmaleki et al. 2018, section 4.2): the weighted maximum
     likelihood of the E-step's samples, once with the reference's std (the mean learns) and once with its mean (the
     std learns), and the KL of each of these two Gaussians from the reference, each to be bounded on its own.
 
-    :param actions: ``(N, B, A)`` the E-step's samples
-    :param weights: ``(N, B)`` their weights (constants; each column sums to 1)
-    :param mean: ``(B, A)`` the Gaussian policy's mean, with gradient
-    :param std: ``(B, A)`` its std, with gradient
-    :param reference_mean: ``(B, A)`` the reference policy's mean (the trust region's centre; constants)
-    :param reference_std: ``(B, A)`` its std (constants)
-    :return: the scalar weighted negative log-likelihood, and the ``()`` batch means KL_μ (reference to the
-        fixed-std Gaussian) and KL_Σ (reference to the fixed-mean Gaussian)
+    :param actions: ``(N, *S, A)`` the E-step's samples
+    :param weights: ``(N, *S)`` their weights (constants; each column sums to 1)
+    :param mean: ``(*S, A)`` the Gaussian policy's mean, with gradient
+    :param std: ``(*S, A)`` its std, with gradient
+    :param reference_mean: ``(*S, A)`` the reference policy's mean (the trust region's centre; constants)
+    :param reference_std: ``(*S, A)`` its std (constants)
+    :param mask: ``S``, 0 on padded steps (which then give no loss and no KL), or None
+    :return: the scalar weighted negative log-likelihood, and the ``()`` means over the real steps KL_μ (reference
+        to the fixed-std Gaussian) and KL_Σ (reference to the fixed-mean Gaussian)
     """
-    _check("weights", weights, tuple(actions.shape[:2]))
+    _check("weights", weights, tuple(actions.shape[:-1]))
     reference_mean, reference_std, weights = reference_mean.detach(), reference_std.detach(), weights.detach()
-    log_prob_mean = gaussian_log_prob(actions, mean, reference_std)  # (N, B)
+    log_prob_mean = gaussian_log_prob(actions, mean, reference_std)  # (N, *S)
     log_prob_std = gaussian_log_prob(actions, reference_mean, std)
-    nll = -(weights * (log_prob_mean + log_prob_std)).sum(dim=0).mean()
-    kl_mean = gaussian_kl(reference_mean, reference_std, mean, reference_std).mean()
-    kl_std = gaussian_kl(reference_mean, reference_std, reference_mean, std).mean()
+    nll = -masked_mean((weights * (log_prob_mean + log_prob_std)).sum(dim=0), mask)
+    kl_mean = masked_mean(gaussian_kl(reference_mean, reference_std, mean, reference_std), mask)
+    kl_std = masked_mean(gaussian_kl(reference_mean, reference_std, reference_mean, std), mask)
     return nll, kl_mean, kl_std
 
 

@@ -1,20 +1,25 @@
 """
-The forward passes of a CRR train step: what its losses are computed from, for a minibatch of transitions
+The forward passes of a train step: what its losses are computed from, for a minibatch of transitions
 (feed-forward policies) or of sequence windows (recurrent policies, unrolled), in one form, so that one loss
-composition (``CRR._compose_losses``) serves both.
+composition per algorithm (``CRR._compose_losses``, ``ABM._compose_losses``) serves both; and the settings of
+training on sequence windows, which CRR and ABM share.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch as th
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, PyTorchObs, ReplayBufferSamples
 
+from sb3_crr import losses
 from sb3_crr.buffers import SequenceSamples
-from sb3_crr.distributions import GaussianMixture
-from sb3_crr.policies import CRRPolicy, RecurrentCRRPolicy
+from sb3_crr.distributions import GaussianMixture, MixtureDraws
+from sb3_crr.policies import CRRPolicy, RecurrentCRRPolicy, RecurrentMixtureActor
 from sb3_crr.policies.recurrent import map_obs
+
+#: the default minibatch (paper A.4.2): 1024 transitions, or 128 sequences for a recurrent policy
+TRANSITION_BATCH_SIZE, SEQUENCE_BATCH_SIZE = 1024, 128
 
 
 class StepInputs(NamedTuple):
@@ -61,13 +66,15 @@ class SequenceInputs(NamedTuple):
     """
     ``inputs`` for the ``L`` trained steps of each window (``S = (L, B)``), with what the K-step estimate needs:
     the online hidden states ``(L', B, H)`` of the actor and the critic (``L' = L + 1`` when the observation after
-    the last step was unrolled too) and the terminations ``(L, B)``.
+    the last step was unrolled too) and the terminations ``(L, B)``; and the target actor's hidden states
+    ``(L + 1, B, H)`` (no gradient), at s_t and at the observation after the last step (ABM's trust region).
     """
 
     inputs: StepInputs
     actor_hidden: th.Tensor
     critic_hidden: th.Tensor
     terminations: th.Tensor
+    target_actor_hidden: th.Tensor
 
 
 def _time_slice(observations: PyTorchObs, start: int, stop: int | None = None) -> PyTorchObs:
@@ -114,4 +121,73 @@ def sequence_inputs(
         bootstrap=gamma * (1.0 - terminations),
         mask=mask,
     )
-    return SequenceInputs(inputs, actor_hidden, critic_hidden, terminations)
+    return SequenceInputs(inputs, actor_hidden, critic_hidden, terminations, target_actor_hidden)
+
+
+def unroll_actor(actor: RecurrentMixtureActor, samples: SequenceSamples, burn_in: int) -> th.Tensor:
+    """
+    A further recurrent network (ABM's prior) unrolled over the windows as :func:`sequence_inputs` unrolls the
+    actor: from the zero state, advanced without gradient over the ``burn_in`` prefix, then over the ``L`` trained
+    steps with gradient.
+
+    :return: ``(L, B, lstm_hidden_size)`` its LSTM's outputs at the trained steps
+    """
+    assert actor.core is not None
+    observations, mask = samples.observations, samples.mask
+    state = actor.core.initial_state(mask.shape[1], mask.device)
+    if burn_in > 0:
+        state = actor.burn_in(_time_slice(observations, 0, burn_in), mask[:burn_in], state)
+    hidden, _ = actor.unroll(_time_slice(observations, burn_in, mask.shape[0]), state)
+    return hidden
+
+
+def per_step(actions: th.Tensor, shape: tuple[int, ...] | th.Size) -> th.Tensor:
+    """``(..., N, A)`` actions of the ``N = prod(S)`` steps in order, viewed as ``(..., *S, A)``."""
+    return actions if len(shape) == 1 else actions.view(*actions.shape[:-2], *shape, actions.shape[-1])
+
+
+@th.no_grad()
+def td_target(policy: CRRPolicy, step: StepInputs, draws: MixtureDraws | None = None) -> th.Tensor:
+    """
+    Policy evaluation target (CRR section 3): r + γ Z_target(s', a'), a' ~ π_target(·|s'), one sample (ref code);
+    projected onto the support ``(*S, n_atoms)`` for a categorical critic, ``S`` for a scalar one.
+
+    :param draws: the draw of a' at each of the prod(S) steps (torch's global RNG if None)
+    """
+    critic = policy.critic
+    next_actions = policy.clip_actions(per_step(step.next_dist.sample(1, draws=draws)[0], step.rewards.shape))
+    target_logits = policy.critic_target.head(step.next_features, next_actions)  # (n_critics, *S, n_atoms)
+    if not critic.distributional:
+        return losses.scalar_td_target(policy.critic_target.values(target_logits), step.rewards, step.bootstrap)
+    return losses.categorical_td_target(th.softmax(target_logits, dim=-1), step.rewards, step.bootstrap, critic.support)
+
+
+def is_recurrent(policy: Any, aliases: dict[str, Any]) -> bool:
+    """:return: whether ``policy`` (a class, or its alias in ``aliases``) is recurrent (it trains on windows)."""
+    policy = aliases.get(policy, policy) if isinstance(policy, str) else policy
+    return isinstance(policy, type) and issubclass(policy, RecurrentCRRPolicy)
+
+
+def sequence_settings(
+    recurrent: bool, sequence_length: int | None, burn_in: int | None, period: int | None, compile_step: bool = False
+) -> tuple[int | None, int | None, int | None]:
+    """:return: ``(sequence_length, burn_in, sequence_period)`` with their defaults, checked against the policy."""
+    given = {"sequence_length": sequence_length, "burn_in": burn_in, "sequence_period": period}
+    if not recurrent:
+        if any(value is not None for value in given.values()):
+            names = ", ".join(name for name, value in given.items() if value is not None)
+            raise ValueError(
+                f"{names}: only recurrent policies train on sequences; use MlpLstmPolicy, CnnLstmPolicy or "
+                "MultiInputLstmPolicy, or drop them (a feed-forward policy trains on transitions)"
+            )
+        return None, None, None
+    if compile_step:
+        raise ValueError("compile_step is not supported with recurrent policies yet; drop it (compile_step=False)")
+    sequence_length = 40 if sequence_length is None else sequence_length
+    burn_in = 0 if burn_in is None else burn_in
+    period = 1 if period is None else period
+    if sequence_length < 1 or burn_in < 0 or period < 1:
+        raise ValueError(
+            f"sequence_length and sequence_period must be >= 1 and burn_in >= 0, got {sequence_length}, {period} and {burn_in}"
+        )
+    return sequence_length, burn_in, period

@@ -1,6 +1,7 @@
 """
 ABM's policy (Siegel et al., ICLR 2020): CRR's actor (a Gaussian head) and critic, a prior of the same shape (the
-advantage-weighted behaviour model) and the dual variables of the MPO step that improves the actor within the prior.
+advantage-weighted behaviour model) and the dual variables of the MPO step that improves the actor within the prior;
+and its recurrent form (RABM): the same on RCRR's recurrent policy, the prior with an LSTM of its own.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_crr.policies.feedforward import CRRPolicy, MixtureActor
+from sb3_crr.policies.recurrent import RecurrentCRRPolicy, RecurrentMixtureActor
 
 # softplus(raw) + this keeps every dual variable positive (Acme's MPO: _MPO_FLOAT_EPSILON)
 _POSITIVE = 1e-8
@@ -83,3 +85,13 @@ class ABMPolicy(CRRPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         return {**super()._get_constructor_parameters(), **self.dual_kwargs, "dual_learning_rate": self.dual_learning_rate}
+
+
+class RecurrentABMPolicy(ABMPolicy, RecurrentCRRPolicy):
+    """
+    RABM's policy: ``ABMPolicy`` on ``RecurrentCRRPolicy`` (every keyword of both). The prior is built as the actor
+    is, with its own features extractor and LSTM, and is unrolled over the training windows alone: acting reads the
+    actor (and the critic, for CWP), so ``predict``'s state holds theirs, as RCRR's does.
+    """
+
+    prior: RecurrentMixtureActor
