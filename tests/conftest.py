@@ -153,3 +153,35 @@ def assert_same_seed_same_parameters(make_model) -> None:
     for a, b in zip(first.policy.state_dict().values(), second.policy.state_dict().values()):
         assert th.equal(a, b)
     assert any(not th.equal(a, b) for a, b in zip(first.policy.parameters(), other.policy.parameters()))
+
+
+# Recurrent policies with their memory removed: the L = 1 equivalence tests of the recurrent algorithms.
+class Memoryless(th.nn.Module):
+    """A recurrent network's features extractor and LSTM, applied to each observation from the zero state."""
+
+    def __init__(self, network):
+        super().__init__()
+        self.network = network
+
+    def forward(self, obs):
+        core = self.network.core
+        hidden, _ = core(self.network.features_extractor(obs)[None], core.initial_state(obs.shape[0]))
+        return hidden[0]
+
+
+def share_memoryless_networks(feedforward, recurrent, names) -> None:
+    """
+    Make the feed-forward policy's networks ``names`` the recurrent policy's, with their memory removed: recurrent
+    weights 0 and forget gates shut (each LSTM output depends on its own step's input only), the recurrent network's
+    features extractor and LSTM as the feed-forward one's extractor, and its heads shared.
+    """
+    for name in names:
+        ff_net, rec_net = getattr(feedforward, name), getattr(recurrent, name)
+        lstm, hidden = rec_net.core.lstm, rec_net.core.hidden_size
+        with th.no_grad():
+            lstm.weight_hh_l0.zero_()
+            lstm.bias_ih_l0[hidden : 2 * hidden] = -1e4
+        ff_net.features_extractor = Memoryless(rec_net)
+        for part in ("body", "logits", "means", "scales", "q_networks"):
+            if hasattr(rec_net, part):
+                setattr(ff_net, part, getattr(rec_net, part))

@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import BoxEnv, make_dataset
+from conftest import BoxEnv, make_dataset, share_memoryless_networks
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -112,28 +112,6 @@ def test_burn_in_steps_give_no_gradient_and_no_loss_but_set_the_state():
 
 
 # ---------------------------------------------------------------------- L = 1 equals the feed-forward step
-class _Memoryless(th.nn.Module):
-    """A recurrent network's features extractor and LSTM, applied to each observation from the zero state."""
-
-    def __init__(self, network):
-        super().__init__()
-        self.network = network
-
-    def forward(self, obs):
-        core = self.network.core
-        hidden, _ = core(self.network.features_extractor(obs)[None], core.initial_state(obs.shape[0]))
-        return hidden[0]
-
-
-def _forget_the_past(policy: RecurrentCRRPolicy) -> None:
-    """Recurrent weights 0 and forget gates shut: each LSTM output depends on its own step's input only."""
-    for network in (policy.actor, policy.critic, policy.actor_target, policy.critic_target):
-        lstm, hidden = network.core.lstm, network.core.hidden_size
-        with th.no_grad():
-            lstm.weight_hh_l0.zero_()
-            lstm.bias_ih_l0[hidden : 2 * hidden] = -1e4
-
-
 @pytest.mark.parametrize(
     "policy_kwargs, filter_, advantage",
     [
@@ -145,15 +123,9 @@ def test_recurrent_loss_at_length_one_equals_the_feed_forward_loss(policy_kwargs
     dataset = make_dataset(n_episodes=4, length=20)
     common = dict(dataset=dataset, filter=filter_, advantage=advantage, seed=0, policy_kwargs={**LSTM, **policy_kwargs})
     recurrent = CRR("MlpLstmPolicy", BoxEnv(), sequence_length=1, **common)
-    _forget_the_past(recurrent.policy)
     feedforward = CRR("MlpPolicy", BoxEnv(), **{**common, "policy_kwargs": {"net_arch": [16], **policy_kwargs}})
     ff, rec = feedforward.policy, recurrent.policy
-    for name in ("actor", "critic", "actor_target", "critic_target"):  # the same networks, memory removed
-        ff_net, rec_net = getattr(ff, name), getattr(rec, name)
-        ff_net.features_extractor = _Memoryless(rec_net)
-        for part in ("body", "logits", "means", "scales", "q_networks"):
-            if hasattr(rec_net, part):
-                setattr(ff_net, part, getattr(rec_net, part))
+    share_memoryless_networks(ff, rec, ("actor", "critic", "actor_target", "critic_target"))
     recurrent.replay_buffer.generator.manual_seed(0)  # the buffer draws from its own generator
     starts = recurrent.replay_buffer.sample_indices(40)
     recurrent.replay_buffer.generator.manual_seed(0)
