@@ -46,7 +46,7 @@ from sb3_crr.datasets import (
 from sb3_crr.datasets.card import dataset_card
 from sb3_crr.divergence import NONFINITE_ACTIONS, DivergenceError, NonFiniteGuard, describe_values
 from sb3_crr.envs import env_for_dataset, make_env
-from sb3_crr.policies import MultiInputPolicy
+from sb3_crr.policies import MultiInputLstmPolicy, MultiInputPolicy
 from sb3_crr.precision import autocast, autocast_dtype, check_precision, full_precision
 from sb3_crr.resume import capture_rng_states, restore_global_rng_states, restore_sampler_state, sampler_seed
 
@@ -730,8 +730,10 @@ def _resolve_env_and_dataset(env: GymEnv | str | None, dataset: Any, flatten: bo
 
 
 def _takes_dicts(policy: Any) -> bool:
-    """:return: whether ``policy`` reads Dict observations (then an env id keeps them for it)."""
-    return policy == "MultiInputPolicy" or (isinstance(policy, type) and issubclass(policy, MultiInputPolicy))
+    """:return: whether ``policy`` reads Dict observations (then an env id keeps them for it), recurrent or not."""
+    if isinstance(policy, str):
+        return policy in ("MultiInputPolicy", "MultiInputLstmPolicy")
+    return isinstance(policy, type) and issubclass(policy, MultiInputPolicy | MultiInputLstmPolicy)
 
 
 def _env_id_of(env: Any) -> str | None:

@@ -13,7 +13,7 @@ from conftest import TINY, make_dataset
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
-from sb3_crr import CRR, OfflineDataset, OfflineReplayBuffer
+from sb3_crr import ABM, CRR, OfflineDataset, OfflineReplayBuffer
 from sb3_crr.cli import main as cli_main
 from sb3_crr.datasets import load_dataset, read_minari, write_minari
 from sb3_crr.envs import env_for_dataset, make_env
@@ -286,6 +286,16 @@ def test_multi_input_policy_learns_on_fetch_goal_observations_and_reports_succes
     result = evaluate(model, "FetchPush-v4", n_episodes=1)
     assert result.lengths[0] == 50 and result.successes is not None and result.successes.shape == (1,)
     assert isinstance(CRR("MultiInputPolicy", dataset=dataset, policy_kwargs=TINY).observation_space, spaces.Dict)
+
+
+@pytest.mark.parametrize("algo", [CRR, ABM])
+def test_a_recurrent_multi_input_policy_keeps_the_env_ids_dict_observations(algo):
+    lstm = dict(net_arch=[8], lstm_hidden_size=8, v_min=-100.0, v_max=0.0)
+    model = algo(
+        "MultiInputLstmPolicy", "FetchPush-v4", dataset=fetch_dataset(), batch_size=4, sequence_length=3, policy_kwargs=lstm
+    )
+    assert isinstance(model.observation_space, spaces.Dict) and isinstance(model.env.observation_space, spaces.Dict)
+    model.learn(2)
 
 
 def test_relabelled_rewards_equal_fetchs_compute_reward_for_goals_achieved_later_in_the_episode():

@@ -279,8 +279,12 @@ def test_train_and_enjoy_a_recurrent_policy_with_its_state(workdir: pathlib.Path
     assert [step for step, (_, start) in enumerate(calls) if start][:2] == [0, EPISODE]  # and reset at episode starts
 
 
+RABM = dict(n_action_samples=4, policy="MlpLstmPolicy", sequence_length=4, burn_in=1)
+
+
 @pytest.mark.parametrize(
-    "algo, keywords", [("d4pg", dict(n_step=2)), ("abm", dict(n_action_samples=4)), ("bcq", dict(n_action_samples=2))]
+    "algo, keywords",
+    [("d4pg", dict(n_step=2)), ("abm", dict(n_action_samples=4)), ("abm", RABM), ("bcq", dict(n_action_samples=2))],
 )
 def test_the_baselines_train_through_the_zoo(workdir: pathlib.Path, algo: str, keywords: dict[str, Any]) -> None:
     entry = {
@@ -291,12 +295,14 @@ def test_the_baselines_train_through_the_zoo(workdir: pathlib.Path, algo: str, k
         "policy_kwargs": "dict(net_arch=[16])",
         **keywords,
     }
-    conf = write_yaml(workdir / f"{algo}.yml", {ENV_ID: entry})
-    logs = workdir / f"logs_{algo}"
+    name = f"{algo}_{entry['policy']}"  # a run folder of its own per parametrisation
+    conf = write_yaml(workdir / f"{name}.yml", {ENV_ID: entry})
+    logs = workdir / f"logs_{name}"
     where = ["--env", ENV_ID, "-f", str(logs)]
     run("train", "--algo", algo, "-conf", conf, *where, "--eval-freq", "10", "--eval-episodes", "1", "--seed", "0")
     model = zoo_hyperparams.ALGORITHMS[algo].load(run_dir(logs, algo) / f"{ENV_ID}.zip")
     assert type(model).__name__ == algo.upper() and model.num_timesteps == 20 and model.replay_buffer is None
+    assert getattr(model, "sequence_length", None) == keywords.get("sequence_length")  # RABM: windows from the YAML
     np.testing.assert_array_equal(np.load(run_dir(logs, algo) / "evaluations.npz")["timesteps"], [10, 20])
     with pytest.raises(ValueError, match=r"unknown key `filter`.*BCQ's keywords" if algo == "bcq" else "unknown key"):
         bad = write_yaml(workdir / f"{algo}_bad.yml", {ENV_ID: {**entry, "filter": "binary"}})
@@ -304,7 +310,7 @@ def test_the_baselines_train_through_the_zoo(workdir: pathlib.Path, algo: str, k
 
 
 def test_the_baselines_shipped_yaml_entries_are_valid() -> None:
-    """zoo_hyperparams/{d4pg,abm,bcq}.yml: the table-5 tasks of crr.yml, keys their algorithms understand."""
+    """zoo_hyperparams/{d4pg,abm,bcq}.yml: crr.yml's table-5 tasks (table 7's too for RABM), keys their algorithms know."""
     crr = yaml.safe_load((ROOT / "zoo_hyperparams" / "crr.yml").read_text())
     suite = "dm_control/"  # table 5: the control suite (lower-case domains; the locomotion ids are CamelCase)
     table_5 = {env_id for env_id in crr if env_id == "default" or env_id.startswith(suite) and env_id[len(suite)].islower()}
@@ -314,6 +320,13 @@ def test_the_baselines_shipped_yaml_entries_are_valid() -> None:
         for env_id, hyperparams in entries.items():
             zoo_hyperparams.check_keys(hyperparams, algo, env_id, f"{algo}.yml")
             assert hyperparams.get("dataset") == crr[env_id].get("dataset")
+    # table 7: RABM on crr.yml's recurrent tasks, with the same windows and Dict observations
+    abm = yaml.safe_load((ROOT / "zoo_hyperparams" / "abm.yml").read_text())
+    recurrent = {env_id for env_id, entry in crr.items() if entry["policy"].endswith("LstmPolicy")}
+    assert {env_id for env_id, entry in abm.items() if entry["policy"].endswith("LstmPolicy")} == recurrent
+    for env_id in recurrent:
+        same = ("policy", "batch_size", "sequence_length", "env_wrapper")
+        assert {key: abm[env_id][key] for key in same} == {key: crr[env_id][key] for key in same}, env_id
     d4pg = yaml.safe_load((ROOT / "zoo_hyperparams" / "d4pg.yml").read_text())
     assert eval(d4pg["default"]["policy_kwargs"]) == dict(n_atoms=51, v_min=-150.0, v_max=150.0)
     assert d4pg["dm_control/manipulator-insert_ball-v0"]["batch_size"] == 1024 and d4pg["default"]["batch_size"] == 256
