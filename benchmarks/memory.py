@@ -1,5 +1,6 @@
 """
-A memory task with a known answer, where only a recurrent policy can do well: RCRR against feed-forward CRR and BC.
+A memory task with a known answer, where only a recurrent policy can do well: RCRR against feed-forward CRR and BC,
+and RABM against feed-forward ABM.
 
 ``CueThenAct``: the first observation shows a cue c = ±1, the next ``delay`` observations do not, and the last
 step (flagged by the observation) pays 1 − |a − c|, then the episode ends. A policy that remembers the cue earns 1;
@@ -13,6 +14,8 @@ feed-forward agents' batch holds as many transitions as the recurrent agents' wi
 - ``rcrr``: ``MlpLstmPolicy``, CRR binary max, windows of whole episodes (``sequence_length = delay + 1``);
 - ``crr``: ``MlpPolicy``, CRR binary max;
 - ``rbc`` and ``bc``: the same two networks with the constant filter (behaviour cloning);
+- ``rabm`` and ``abm`` (``--agents rabm abm``): ABM (its defaults: 20 action samples, the KL bounds of Siegel et al.)
+  with the same two networks, windows and budgets;
 - the window ablation (``--agents rcrr_half rcrr_half_burn_in``): RCRR on windows of half an episode, drawn at any
   step, twice as many per step, without and with a burn-in prefix of ``delay`` steps;
 
@@ -23,6 +26,7 @@ Rows go to ``results/memory.csv`` as they finish (a rerun skips the rows already
 
     python -m benchmarks.memory                       # delays 1 4 16, seeds 0 1 2, 2000 steps
     python -m benchmarks.memory --delays 4 --seeds 0 --steps 500 --out /tmp/memory   # a quick look
+    python -m benchmarks.memory --delays 1 4 --agents rabm abm                       # RABM against ABM
 """
 
 from __future__ import annotations
@@ -42,21 +46,23 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.stats import format_mean_se
-from sb3_crr import CRR, OfflineDataset
+from sb3_crr import ABM, CRR, OfflineDataset
 from sb3_crr.evaluation import evaluate
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 COLUMNS = ("delay", "agent", "mode", "seed", "return", "train_seconds", "steps")
-#: agent -> (policy, filter, advantage, window): "episode" windows hold whole episodes (delay + 1 steps, one per
-#: episode); "half" windows hold half of one, start at any step and, with "+burn_in", follow a burn-in prefix of
+#: agent -> (algorithm, policy, its keywords, window): "episode" windows hold whole episodes (delay + 1 steps, one
+#: per episode); "half" windows hold half of one, start at any step and, with "+burn_in", follow a burn-in prefix of
 #: ``delay`` steps (so that the cue is in the prefix or the window)
-AGENTS: dict[str, tuple[str, str, str, str]] = {
-    "rcrr": ("MlpLstmPolicy", "binary", "max", "episode"),
-    "crr": ("MlpPolicy", "binary", "max", ""),
-    "rbc": ("MlpLstmPolicy", "bc", "mean", "episode"),
-    "bc": ("MlpPolicy", "bc", "mean", ""),
-    "rcrr_half": ("MlpLstmPolicy", "binary", "max", "half"),
-    "rcrr_half_burn_in": ("MlpLstmPolicy", "binary", "max", "half+burn_in"),
+AGENTS: dict[str, tuple[type[CRR] | type[ABM], str, dict[str, str], str]] = {
+    "rcrr": (CRR, "MlpLstmPolicy", dict(filter="binary", advantage="max"), "episode"),
+    "crr": (CRR, "MlpPolicy", dict(filter="binary", advantage="max"), ""),
+    "rbc": (CRR, "MlpLstmPolicy", dict(filter="bc", advantage="mean"), "episode"),
+    "bc": (CRR, "MlpPolicy", dict(filter="bc", advantage="mean"), ""),
+    "rcrr_half": (CRR, "MlpLstmPolicy", dict(filter="binary", advantage="max"), "half"),
+    "rcrr_half_burn_in": (CRR, "MlpLstmPolicy", dict(filter="binary", advantage="max"), "half+burn_in"),
+    "rabm": (ABM, "MlpLstmPolicy", {}, "episode"),
+    "abm": (ABM, "MlpPolicy", {}, ""),
 }
 #: the agents of the main table (the others are the window ablation: ``--agents rcrr_half rcrr_half_burn_in``)
 MAIN_AGENTS = ["rcrr", "crr", "rbc", "bc"]
@@ -124,12 +130,12 @@ def cue_dataset(n_episodes: int, delay: int = 3, good_fraction: float = 0.5, see
     )
 
 
-def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.Namespace, seed: int) -> CRR:
+def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.Namespace, seed: int) -> CRR | ABM:
     """One agent of :data:`AGENTS` for ``delay``, with as many transitions per step as ``args.batch`` episodes."""
-    policy, filter_, advantage, window = AGENTS[agent]
+    algorithm, policy, keywords, window = AGENTS[agent]
     episode = delay + 1
     policy_kwargs: dict[str, Any] = dict(n_components=1, n_atoms=21, v_min=-1.0, v_max=1.0)
-    kwargs: dict[str, Any] = dict(filter=filter_, advantage=advantage)
+    kwargs: dict[str, Any] = dict(keywords)
     if window == "episode":
         kwargs.update(batch_size=args.batch, sequence_length=episode, sequence_period=episode)
     elif window:
@@ -142,7 +148,7 @@ def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.N
         policy_kwargs.update(net_arch=[args.hidden], lstm_hidden_size=args.hidden)
     else:
         policy_kwargs.update(net_arch=[args.hidden, args.hidden])
-    return CRR(
+    return algorithm(
         policy,
         CueThenAct(delay),
         dataset=dataset,
@@ -206,12 +212,14 @@ def write_table(args: argparse.Namespace) -> str:
     delays = sorted({delay for delay, _ in scores})
     agents = [agent for agent in AGENTS if any((delay, agent) in scores for delay in delays)]
     pairs = [("rcrr", "crr"), ("rcrr", "rbc"), ("rbc", "bc"), ("rcrr_half_burn_in", "rcrr_half"), ("rcrr", "rcrr_half")]
+    pairs += [("rabm", "abm"), ("rcrr", "rabm")]
     pairs = [(a, b) for a, b in pairs if a in agents and b in agents]
     lines = [
-        "# Memory: recurrent CRR against feed-forward CRR and BC on the cue-then-act task",
+        "# Memory: recurrent CRR against feed-forward CRR and BC (and RABM against ABM) on the cue-then-act task",
         "",
         "Commands: `python -m benchmarks.memory --threads 1` (the main grid: delays 1, 4, 16, seeds 0-2) and "
-        "`python -m benchmarks.memory --delays 4 --agents rcrr_half rcrr_half_burn_in` (the window ablation); each "
+        "`python -m benchmarks.memory --delays 4 --agents rcrr_half rcrr_half_burn_in` (the window ablation) and "
+        "`python -m benchmarks.memory --delays 1 4 --agents rabm abm` (RABM against ABM); each "
         "run appends its rows to `memory.csv`, skips those already there, and rewrites this table from all of them "
         "(see the script's docstring for the task and the agents).",
         "",
@@ -236,8 +244,7 @@ def write_table(args: argparse.Namespace) -> str:
             both = [s for s in seeds if s in scores.get((delay, first), {}) and s in scores.get((delay, second), {})]
             differences = [scores[(delay, first)][s] - scores[(delay, second)][s] for s in both]
             cells.append(format_mean_se(differences, digits=3) if differences else "")
-        row = f"| {delay} | {len(seeds)} | {behaviour / args.episodes_in_dataset:.3f} | " + " | ".join(cells) + " |"
-        lines.append(row)
+        lines.append(f"| {delay} | {len(seeds)} | {behaviour / args.episodes_in_dataset:.3f} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
     (args.out / "memory.md").write_text(text)
     return text
