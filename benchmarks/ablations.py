@@ -25,7 +25,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
 
-from benchmarks import paper_tables, report
+from benchmarks import paper_tables, report, stats
 from sb3_crr.acting import ACTING_MODES
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -109,7 +109,7 @@ def _paired(a: dict[int, float], b: dict[int, float]) -> str:
     seeds = sorted(set(a) & set(b))
     if not seeds:
         return "—"
-    diff, se, _ = report.compare([a[s] for s in seeds], [b[s] for s in seeds], paired=True)
+    diff, se, _ = stats.compare([a[s] for s in seeds], [b[s] for s in seeds], paired=True)
     return f"{diff:+.0f} ± {se:.0f}" if len(seeds) > 1 else f"{diff:+.0f}"
 
 

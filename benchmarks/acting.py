@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks import paper_tables, report
+from benchmarks import paper_tables, stats
 from sb3_crr.acting import ACTING_MODES
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -117,7 +117,7 @@ def write_report(out: pathlib.Path) -> str:
             seeds = sorted(set(by_seed) & set(base))
             array = np.array(list(by_seed.values()))
             se = array.std(ddof=1) / np.sqrt(len(array)) if len(array) > 1 else 0.0
-            diff, diff_se, verdict = report.compare([by_seed[s] for s in seeds], [base[s] for s in seeds], paired=True)
+            diff, diff_se, verdict = stats.compare([by_seed[s] for s in seeds], [base[s] for s in seeds], paired=True)
             rule = f"`{mode}`" + ("" if beta == "nan" else f", cwp_beta {beta}")
             effect = "—" if mode == "deterministic" else f"{diff:+.0f} ± {diff_se:.0f} ({verdict})"
             lines.append(f"| {rule} | {array.mean():.0f} ± {se:.0f} | {effect} |")

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks import d3rlpy_baselines, paper_tables, report
+from benchmarks import d3rlpy_baselines, paper_tables, report, stats
 from sb3_crr.acting import ACTING_MODES, DEFAULT_ACTING_MODE
 from sb3_crr.presets import preset
 
@@ -172,7 +172,7 @@ def paired_table(table: Curves, tasks: Sequence[str], step: int, pairs: Sequence
                 cells.append("—")
                 continue
             paired = a[0] == b[0]  # one model per seed, two acting modes
-            diff, se, verdict = report.compare([va[s] for s in seeds], [vb[s] for s in seeds], paired=paired)
+            diff, se, verdict = stats.compare([va[s] for s in seeds], [vb[s] for s in seeds], paired=paired)
             cells.append(f"{diff:+.0f} ± {se:.0f} ({verdict})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines
@@ -195,7 +195,7 @@ def acting_table(table: Curves, tasks: Sequence[str], step: int, agent: str, ref
             if mode == reference or not seeds:
                 cells.append("—")
                 continue
-            diff, se, verdict = report.compare([values[s] for s in seeds], [base[s] for s in seeds], paired=True)
+            diff, se, verdict = stats.compare([values[s] for s in seeds], [base[s] for s in seeds], paired=True)
             cells.append(f"{diff:+.0f} ± {se:.0f} ({verdict})")
         mark = " (default)" if _is_default(agent, mode) else ""
         lines.append(f"| `{mode}`{mark} | " + " | ".join(cells) + " |")

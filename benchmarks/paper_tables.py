@@ -40,9 +40,7 @@ from typing import Any
 from stable_baselines3.common.logger import KVWriter
 
 from benchmarks import d3rlpy_baselines
-from benchmarks.rows import COLUMNS as COLUMNS  # re-exported for the scripts that run this grid
 from benchmarks.rows import SnapshotRow, append_rows, done_keys
-from benchmarks.rows import read_rows as read_rows
 from sb3_crr.encoders import PixelEncoder
 
 HERE = pathlib.Path(__file__).resolve().parent

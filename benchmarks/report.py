@@ -21,7 +21,6 @@ import numpy as np
 from benchmarks.claims import CWP_PAIRS, check_claims
 from benchmarks.plots import figure
 from benchmarks.rows import load
-from benchmarks.stats import compare as compare  # re-exported for the scripts that compare through report
 from benchmarks.stats import iqm_and_gap, seed_scores, summary
 
 PRESET_ORDER = [

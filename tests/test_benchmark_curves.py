@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from benchmarks import ablations, learning_curves, paper_tables
+from benchmarks.rows import COLUMNS, append_rows, read_rows
 from sb3_crr.acting import ACTING_MODES
 from sb3_crr.datasets import OfflineDataset, write_npz
 
 
 def _row(preset: str, task: str, seed: int, step: int, mode: str, mean: float) -> dict:
-    row = dict.fromkeys(paper_tables.COLUMNS, 0)
+    row = dict.fromkeys(COLUMNS, 0)
     row.update(preset=preset, run=preset, task=task, seed=seed, step=step, mode=mode, mean_return=mean)
     row.update(dataset_mean_return=10.0, dataset_max_return=100.0, total_steps=step, snapshot_interval=step)
     return row
@@ -38,7 +39,7 @@ def test_ablation_effects_are_paired_by_seed(tmp_path):
         for mode in ACTING_MODES:
             rows.append(_row("base", "cartpole-swingup", seed, 10, mode, level))
             rows.append(_row("one_gaussian", "cartpole-swingup", seed, 10, mode, level + 10 + (mode == "stochastic")))
-    paper_tables.append_rows(tmp_path / "results.csv", rows)
+    append_rows(tmp_path / "results.csv", rows)
     text = ablations.write_report(tmp_path)
     assert "| one_gaussian | 3 | 310 ± 115 (+10 ± 0) |" in text
     assert "| one_gaussian | +0 ± 0 | +1 ± 0 |" in text  # densest, stochastic minus deterministic on the same models
@@ -51,7 +52,7 @@ def test_learning_curve_ratios_and_pairs(tmp_path):
             rows.append(_row("crr_binary_max", "cartpole-swingup", seed, step, learning_curves.DEFAULT_MODE, 240.0))
             rows.append(_row("d3rlpy_crr", "cartpole-swingup", seed, step, "predict", 200.0))
             rows.append(_row("bc", "cartpole-swingup", seed, step, learning_curves.DEFAULT_MODE, 100.0 + 10 * seed))
-    paper_tables.append_rows(tmp_path / "results.csv", rows)
+    append_rows(tmp_path / "results.csv", rows)
     text = learning_curves.write_report(tmp_path)
     assert "| cartpole-swingup | 240 / 200 = **1.20x** | 240 / 200 = **1.20x** |" in text
     assert "| mean ratio | 1.20x over 1 task | 1.20x over 1 task |" in text
@@ -84,7 +85,7 @@ def test_learning_curves_score_both_libraries_in_their_modes_at_the_chosen_steps
     assert dict(runs[1].kwargs)["crr_kwargs"] == dict(weight_type="binary", advantage_type="max")
     outcomes = paper_tables.run_grid(runs, tmp_path / "results.csv", backend="local", log=lambda _: None)
     assert all(o["error"] is None for o in outcomes), [o["error"] for o in outcomes]
-    rows = paper_tables.read_rows(tmp_path / "results.csv")
+    rows = read_rows(tmp_path / "results.csv")
     assert sorted({int(r["step"]) for r in rows}) == [2, 6]  # step 4 is a snapshot but is not scored
     assert {r["mode"] for r in rows if r["preset"] == "d3rlpy_crr"} == {"predict", "deterministic"}
     assert {r["mode"] for r in rows if r["preset"] == "crr_binary_max"} == set(ACTING_MODES)
