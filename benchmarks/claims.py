@@ -48,6 +48,7 @@ class Claim:
     :param expected: ``"better"``, ``"no worse"`` or ``"worse"`` (of ``a`` against ``b``)
     :param paired: compare seed by seed (the same seeds' models, e.g. acting with and without CWP)
     :param easy_tasks_only: the paper makes the claim for ``EASY_TASKS``; other tasks' lines say so
+    :param hard_tasks_only: the paper makes the claim for the other tasks; ``EASY_TASKS``' lines say so
     :param optional: the section is left out when none of its columns are in the table
     """
 
@@ -56,6 +57,7 @@ class Claim:
     expected: str
     paired: bool = False
     easy_tasks_only: bool = False
+    hard_tasks_only: bool = False
     optional: bool = False
 
 
@@ -97,6 +99,13 @@ CLAIMS = (
         "**CRR beats offline D4PG, ABM and BCQ** (best CRR column vs each baseline of ours):",
         tuple(Comparison(BEST_CRR, baseline, DATASET_MEAN) for baseline in OUR_BASELINES),
         "better",
+        optional=True,
+    ),
+    Claim(  # section 5 and tables 5-6: D4PG does well on the easy tasks' data and fails on the hard ones
+        "**Offline D4PG collapses on the hard tasks** (`d4pg` vs `bc`; the paper's easy tasks: cartpole, walker, finger):",
+        (Comparison("d4pg", "bc", DATASET_MEAN),),
+        "worse",
+        hard_tasks_only=True,
         optional=True,
     ),
 )
@@ -167,6 +176,8 @@ class _Checker:
             note = comparison.note.format(dataset_mean=dataset_mean)
             if claim.easy_tasks_only and task not in EASY_TASKS:
                 note += " (a hard task in the paper)"
+            if claim.hard_tasks_only and task in EASY_TASKS:
+                note += " (an easy task in the paper)"
             out.append(text + note)
         return out
 

@@ -316,3 +316,10 @@ def test_claims_are_checked_by_direction_against_two_standard_errors() -> None:
     assert no_worse[0].endswith("**not confirmed (worse)**")  # walker is one of the paper's easy tasks: no note
     assert no_worse[1].endswith("**confirmed (within noise)**")
     assert hurts[0].endswith("**not confirmed (better)**")
+
+
+def test_a_claim_about_the_hard_tasks_says_so_on_the_papers_easy_ones() -> None:
+    rows = _made_up_rows()  # walker-walk is one of the paper's easy tasks
+    claims = (Claim("**BC worse on the hard tasks**", (Comparison("bc", "crr_binary"),), "worse", hard_tasks_only=True),)
+    lines = check_claims(rows, ["walker-walk"], ["crr_binary"], {"walker-walk": 10.0}, claims).splitlines()
+    assert lines[1].endswith("**confirmed** (an easy task in the paper)")
