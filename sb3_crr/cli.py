@@ -65,7 +65,7 @@ def _build_model(args: argparse.Namespace) -> Any:
     dataset = load_dataset(args.dataset, mmap=args.mmap) if args.dataset is not None else None
     dict_obs = dataset is not None and isinstance(dataset.observation_space, spaces.Dict)
     model = CRR(
-        "MultiInputPolicy" if dict_obs else "MlpPolicy",
+        args.policy or ("MultiInputPolicy" if dict_obs else "MlpPolicy"),
         env,  # None: the env the dataset names
         dataset=dataset,
         filter=args.filter,
@@ -240,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_train(commands: Any) -> None:
     """The ``train`` command: its flags' defaults are the preset ``main`` and its budget."""
+    from sb3_crr.crr import CRR
+
     train = commands.add_parser("train", help="train CRR offline on a dataset and evaluate it")
     train.add_argument(
         "--env", default=None, help=f"env id for evaluation (default: the dataset's own env; {CARTPOLE} without --dataset)"
@@ -250,6 +252,12 @@ def _add_train(commands: Any) -> None:
     train.add_argument("--resume", default=None, metavar="CHECKPOINT", help="go on from a saved model or checkpoint")
     train.add_argument("--checkpoint-every", type=int, default=0, metavar="N", help="save a checkpoint every N steps")
     train.add_argument("--checkpoint-dir", default="checkpoints", help="where --checkpoint-every writes")
+    train.add_argument(
+        "--policy",
+        default=None,
+        choices=sorted(CRR.policy_aliases),
+        help="the policy (default: MultiInputPolicy for Dict observations, else MlpPolicy; *LstmPolicy: recurrent)",
+    )
     train.add_argument("--filter", default=TRAIN_DEFAULTS["filter"], choices=["exp", "binary", "bc"])
     train.add_argument("--advantage", default=TRAIN_DEFAULTS["advantage"], choices=["mean", "max"])
     train.add_argument("--batch-size", type=int, default=TRAIN_DEFAULTS["batch_size"])

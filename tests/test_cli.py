@@ -45,6 +45,7 @@ def run(argv, capsys):
         (["train", "--dataset", "{root}/pendulum.npz", "--env", "MountainCarContinuous-v0"], "observations: shape (3,)"),
         (["train", "--env", "NoSuchEnv-v9"], "NoSuchEnv"),
         (["train", "--filter", "softmax"], "invalid choice: 'softmax'"),
+        (["train", "--policy", "LstmPolicy"], "invalid choice: 'LstmPolicy'"),
         (["train", "--resume", "{root}/missing.zip"], "no such model file"),
         (["evaluate", "{root}/damaged.zip", "--env", "Pendulum-v1"], "truncated or corrupt"),
         (["datasets"], "required: TOOL"),
@@ -78,6 +79,13 @@ def test_train_takes_the_env_from_the_datasets_metadata(files, capsys, tmp_path)
     assert CRR.load(tmp_path / "m.zip").env_id == "Pendulum-v1"
     status, out, _ = run(["evaluate", tmp_path / "m.zip", "--episodes", "1"], capsys)  # the env recorded in the model
     assert status == 0 and out.startswith("Pendulum-v1: return")
+
+
+def test_train_with_a_recurrent_policy_saves_a_recurrent_model_that_evaluates(files, capsys, tmp_path):
+    argv = ["train", "--dataset", files / "pendulum.npz", "--policy", "MlpLstmPolicy", *FAST, "--save", tmp_path / "m"]
+    status, out, _ = run(argv, capsys)
+    assert status == 0 and "evaluation return" in out
+    assert CRR.load(tmp_path / "m.zip").recurrent
 
 
 def test_train_on_a_dataset_that_names_no_env_trains_and_says_why_it_does_not_evaluate(files, capsys):
