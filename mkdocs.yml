@@ -8,6 +8,7 @@ nav:
   - Home: index.md
   - Algorithms:
       - CRR (and BC): algorithms/crr.md
+      - D4PG, ABM, BCQ: algorithms/baselines.md
   - Guide:
       - Offline evaluation: guide/offline_evaluation.md
       - The Hugging Face hub: guide/hub.md
