@@ -1,7 +1,8 @@
 """
 The paper's table 7 at a CPU's scale: CRR exp, CRR binary max and BC from pixels (egocentric camera and
-proprioception, ``MultiInputPolicy`` with the ResNet pixel encoder) on one locomotion task, dm-control's
-RodentRunGaps, from a scripted dataset. The grid runs through ``benchmarks/paper_tables.py`` (one row schema, one
+proprioception, the ResNet pixel encoder), each feed-forward (``MultiInputPolicy``) and recurrent
+(``MultiInputLstmPolicy``, as the paper's agents are), on one locomotion task, dm-control's RodentRunGaps, from a
+scripted dataset. The grid runs through ``benchmarks/paper_tables.py`` (one row schema, one
 training process at a time); this script adds the scripted behaviours' returns as reference rows and writes the
 table and the plot.
 
