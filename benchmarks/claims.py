@@ -87,7 +87,8 @@ CLAIMS = (
     ),
     Claim(
         "**sb3_crr ≥ d3rlpy_crr** (the project's claim; ratio of mean scores, same data, gradient steps, batch and "
-        "256x256 networks; d3rlpy's CRR is configured as binary max and acts without CWP):",
+        "256x256 networks; d3rlpy's CRR is configured as binary max and acts by its `predict`: CWP over 4 samples of its "
+        "Gaussian, noise on):",
         (
             Comparison("crr_binary_max_nocwp", "d3rlpy_crr"),
             Comparison("crr_binary_max", "d3rlpy_crr"),
