@@ -87,8 +87,8 @@ CLAIMS = (
     ),
     Claim(
         "**sb3_crr ≥ d3rlpy_crr** (the project's claim; ratio of mean scores, same data, gradient steps, batch and "
-        "256x256 networks; d3rlpy's CRR is configured as binary max and acts by its `predict`: CWP over 4 samples of its "
-        "Gaussian, noise on):",
+        "256x256 networks; d3rlpy's CRR is configured as binary max and acts as the rows' `mode` says: `predict` is its "
+        "own CWP over 4 noisy samples, `deterministic` its tanh(μ)):",
         (
             Comparison("crr_binary_max_nocwp", "d3rlpy_crr"),
             Comparison("crr_binary_max", "d3rlpy_crr"),

@@ -81,7 +81,7 @@ D3RLPY_PRESETS = ("d3rlpy_crr", "d3rlpy_bc", "d3rlpy_bcq")
 # Our baselines (sb3_crr's D4PG, ABM, BCQ): each algorithm's own defaults (the paper's and authors' settings) but
 # for the grid's batch size and its 256x256 networks (every network of the algorithm).
 BASELINE_PRESETS = ("d4pg", "abm", "bcq")
-# d3rlpy's CRR column is configured like this preset of ours (filter and advantage); it acts by its `predict`.
+# d3rlpy's CRR column is configured like this preset of ours (filter and advantage); it acts by its own `predict`.
 D3RLPY_CRR_LIKE = "crr_binary_max"
 
 
