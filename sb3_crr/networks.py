@@ -9,12 +9,23 @@ from torch import nn
 PAPER = "paper"
 
 
+def activation(activation_fn: type[nn.Module]) -> nn.Module:
+    """
+    An activation layer of ``activation_fn``; a ReLU works in place. Its input is always a fresh linear output that
+    no backward pass reads (a linear's backward needs its input, ReLU's its output), so overwriting it is exact and
+    saves one activation-sized allocation per layer and step (and the page faults of touching it anew).
+    """
+    if issubclass(activation_fn, nn.ReLU):
+        return activation_fn(inplace=True)
+    return activation_fn()
+
+
 class ResidualBlock(nn.Module):
     """``LayerNorm(x + MLP[d, d](x))``, a block of the paper's neck."""
 
     def __init__(self, dim: int, activation_fn: type[nn.Module] = nn.ReLU) -> None:
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(dim, dim), activation_fn(), nn.Linear(dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), activation(activation_fn), nn.Linear(dim, dim))
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
@@ -90,7 +101,7 @@ class MlpNetwork(nn.Module):
         last = input_dim
         for index, size in enumerate(net_arch):
             layers.append(nn.Linear(last, size))
-            layers += [nn.LayerNorm(size), nn.Tanh()] if layer_norm and index == 0 else [activation_fn()]
+            layers += [nn.LayerNorm(size), nn.Tanh()] if layer_norm and index == 0 else [activation(activation_fn)]
             last = size
         self.net = nn.Sequential(*layers)
         self.output_dim = last

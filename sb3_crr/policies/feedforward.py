@@ -93,7 +93,12 @@ class MixtureActor(NormalizedModel):
         means = self.means(hidden).float().view(shape)
         if self.tanh_means:
             means = self.action_center + self.action_half_range * th.tanh(means)
-        return GaussianMixture(self.logits(hidden).float(), means, stds)
+        if self.n_components == 1:
+            # one Gaussian's weight is 1 whatever its logit (a softmax over one term): the logits head is not run
+            logits = means.new_zeros(means.shape[:2])
+        else:
+            logits = self.logits(hidden).float()
+        return GaussianMixture(logits, means, stds)
 
 
 class DistributionalCritic(NormalizedModel):
