@@ -85,7 +85,7 @@ def guard_microseconds(device: th.device, batch_size: int, repeats: int = 2000) 
     loss = stats[0]
 
     def guarded() -> None:
-        norms = th.stack([*(model._gradient_norm(owner) for owner in owners), loss.detach().float()])
+        norms = th.cat([model._gradient_norms(owners), loss.detach().float()[None]])
         model._step_norms = norms
         model._record_step(stats)
 

@@ -544,7 +544,10 @@ def _stats(
 ) -> th.Tensor:
     """:return: the ``_STATS`` values of a step (means over its real steps ``S``), one tensor on the device."""
     per_step = (q_data, adv, weights, (weights > 0).to(weights.dtype), spread.detach())
-    return th.stack([critic_loss.detach(), actor_loss.detach(), *(losses.masked_mean(value, mask) for value in per_step)])
+    step_losses = th.stack([critic_loss.detach(), actor_loss.detach()])
+    if mask is None:  # every step is real: the five means as one reduction
+        return th.cat([step_losses, th.stack(per_step).flatten(1).mean(dim=1)])
+    return th.cat([step_losses, th.stack([losses.masked_mean(value, mask) for value in per_step])])
 
 
 def _is_recurrent(policy: Any) -> bool:

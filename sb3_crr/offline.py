@@ -435,7 +435,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     def _record_step(self, stats: th.Tensor) -> None:
         """Accumulate the step's statistics for the logger and its health for the guard, on the device."""
         norms = self._step_norms if self._step_norms is not None else stats.new_zeros(len(self.optimizer_owners) + 1)
-        values = th.cat([stats, norms.to(stats.dtype)])
+        values = th.cat([stats, norms.to(stats.dtype)])  # a fresh tensor: the guard keeps it
         if self.on_nonfinite == "skip" and self._step_finite is not None:
             kept = self._step_finite
             self._stats_sum += th.where(kept, stats, th.zeros_like(stats))
@@ -473,7 +473,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             if scaler is not None:
                 self._unscale(trained, loss, scaler)
             # the gradient norms and the loss (a constant inf in a loss has a finite gradient): what the guard checks
-            norms = th.stack([*(self._gradient_norm(model) for model in owners), loss.detach().float()])
+            norms = th.cat([self._gradient_norms(owners), loss.detach().float()[None]])
             finite = self._track_health(norms)
             self._step(trained, finite)
 
@@ -483,14 +483,26 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._parameters[id(model)] = list(model.parameters())
         return self._parameters[id(model)]
 
-    def _gradient_norm(self, model: th.nn.Module) -> th.Tensor:
-        """The total gradient norm of ``model``, clipped to ``max_grad_norm`` when set (the norm before clipping)."""
-        parameters = [p for p in self._parameters_of(model) if p.grad is not None]
-        if not parameters:  # a network this step does not train; torch's norm of nothing is a CPU tensor
-            return th.zeros((), device=self.device)
-        if self.max_grad_norm is not None:
-            return th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
-        return th.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
+    def _gradient_norms(self, models: list[th.nn.Module]) -> th.Tensor:
+        """
+        ``(len(models),)`` each network's total gradient norm (0 for one without gradients), each clipped to
+        ``max_grad_norm`` when set (the norms before clipping). The same arithmetic as torch's ``clip_grad_norm_``
+        (a norm per tensor, then the norm of those), for all networks in one ``_foreach_norm``: torch's helpers sort
+        the tensors by device and dtype in Python at every call, which costs more than the norms of small networks.
+        """
+        grads = [[p.grad for p in self._parameters_of(model) if p.grad is not None] for model in models]
+        every = [grad for model_grads in grads for grad in model_grads]
+        if not every:
+            return th.zeros(len(models), device=self.device)
+        per_tensor = th.stack(th._foreach_norm(every))
+        norms, start = [], 0
+        for model_grads in grads:
+            norm = th.linalg.vector_norm(per_tensor[start : start + len(model_grads)])  # 0 for no gradients
+            start += len(model_grads)
+            if self.max_grad_norm is not None and model_grads:
+                th._foreach_mul_(model_grads, th.clamp(self.max_grad_norm / (norm + 1e-6), max=1.0))
+            norms.append(norm)
+        return th.stack(norms)
 
     def _unscale(self, trained: list[Any], loss: th.Tensor, scaler: th.amp.GradScaler) -> None:
         """

@@ -9,7 +9,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_crr import CRR
-from sb3_crr.divergence import DivergenceError
+from sb3_crr.divergence import DivergenceError, NonFiniteGuard
 
 
 @pytest.fixture(scope="module")
@@ -185,3 +185,18 @@ def test_the_baselines_take_the_guards_option(algorithm):
     assert model.on_nonfinite == "skip"
     with pytest.raises(ValueError, match="on_nonfinite"):
         getattr(sb3_crr, algorithm)("MlpPolicy", BoxEnv(), dataset=make_dataset(), on_nonfinite="ignore")
+
+
+def test_the_guard_finds_the_first_bad_step_across_its_blocks_of_kept_steps():
+    """The guard keeps steps and searches them a block at a time: the first bad step and skipped count stay exact."""
+    guard = NonFiniteGuard(("loss", "norm"), th.device("cpu"), block=8)
+    guard.reset(base_step=100)
+    for step in range(30):
+        values = th.tensor([float(step), math.nan if step in (11, 19) else 1.0])
+        guard.record(values, skipped=th.tensor(step in (5, 11)))  # step 11 was skipped: no divergence
+    assert guard.count == 30 and int(guard.skipped) == 2
+    step, values = guard.first_nonfinite()
+    assert step == 100 + 19 + 1 and values["loss"] == 19.0 and math.isnan(values["norm"])
+    guard.reset(base_step=130)
+    guard.record(th.tensor([1.0, 1.0]))
+    assert guard.first_nonfinite() is None and int(guard.skipped) == 0
