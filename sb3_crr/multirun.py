@@ -9,9 +9,12 @@ per layer serves all K models, so small networks pay the per-operation overhead 
 ``train_many(models, n)`` leaves each model as ``model.learn(n)`` would have (to float tolerance: batched and
 single matrix products round differently): the result is K ordinary models that save, load and act alone.
 
+Each linear layer of the K models is one ``baddbmm`` (``sb3_crr.batched_linear``: vmap's own mapping of a linear
+layer makes three passes over its output, and drops autocast's bfloat16 output).
+
 Where it pays: a step bound by per-operation costs (small networks and batches; GPUs, where a small step is bound by
-kernel launches). On one CPU core a step is bound by its work per row, which stacking does not reduce: measured
-1.1-1.2x the model-steps/s of sequential runs at batch 256 and slower at batch 1024 (benchmarks/results/speed.md).
+kernel launches). On one CPU core a step is bound by its work per row, which stacking does not reduce, and K models'
+activations leave the caches: measured below the model-steps/s of sequential runs (benchmarks/results/speed.md).
 
 An algorithm takes part by splitting its step in two (as ``CRR`` does): ``_step_inputs(indices)`` draws everything
 random in a step, and ``_step_losses(*inputs)`` is a deterministic function of those inputs that returns the loss
@@ -30,6 +33,7 @@ from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 from torch.utils._pytree import tree_map
 
+from sb3_crr.batched_linear import batched_linears
 from sb3_crr.offline import CHECK_INTERVAL, OfflineAlgorithm
 from sb3_crr.precision import autocast, full_precision
 
@@ -200,7 +204,7 @@ class _Stack:
         per_model = [model._step_inputs(model.replay_buffer.sample_indices(lead.batch_size)) for model in models]
         inputs = tree_map(lambda *values: None if values[0] is None else th.stack(values), *per_model)
         in_dims = (0, 0, tree_map(lambda value: None if value is None else 0, inputs))  # None: an input not used
-        with autocast(lead.device, lead._amp_dtype):
+        with autocast(lead.device, lead._amp_dtype), batched_linears(lead.policy):
             loss, stats = vmap(self._one, in_dims=in_dims, randomness="error")(self.params, self.buffers, inputs)
         norms = self._optimize(loss)
         for model, model_stats, model_norms in zip(models, stats, norms):

@@ -7,7 +7,7 @@ import torch as th
 from conftest import BoxEnv, make_dataset
 from stable_baselines3.common.logger import configure
 
-from sb3_crr import CRR, OfflineDataset
+from sb3_crr import CRR, OfflineDataset, precision
 from sb3_crr.divergence import DivergenceError
 from sb3_crr.multirun import train_many
 
@@ -178,3 +178,17 @@ def test_train_many_refuses_fp16_and_models_without_data():
     model.replay_buffer = None
     with pytest.raises(ValueError, match="has no dataset to learn from"):
         train_many([model], 1)
+
+
+@pytest.mark.skipif(not precision.cpu_has_bf16_units(), reason="this CPU has no bfloat16 matrix units")
+def test_bf16_models_side_by_side_run_their_layers_in_bfloat16_as_alone():
+    """Stacked layers are one fused product whose output has the dtype of a single model's layer under autocast."""
+    dataset = make_dataset(obs_dim=3, action_dim=2)
+    models = [make(seed, dataset, precision="bf16") for seed in range(2)]
+    dtypes = []
+    hook = models[0].policy.actor.body.net[0].register_forward_hook(lambda module, args, out: dtypes.append(out.dtype))
+    train_many(models, 2)
+    hook.remove()
+    assert dtypes == [th.bfloat16, th.bfloat16]
+    assert type(models[0].policy.actor.body.net[0]).forward is th.nn.Linear.forward  # the layers are plain again
+    assert "forward" not in vars(models[0].policy.actor.body.net[0])
