@@ -45,6 +45,9 @@ class ExportablePolicy(nn.Module):
             )
         self.policy = copy.deepcopy(policy).cpu()
         self.policy.set_training_mode(False)
+        for layer in self.policy.modules():  # in-place ReLUs save training memory; a traced graph run with autograd
+            if isinstance(layer, nn.ReLU):  # on (TorchScript's interpreter) can refuse them: export the plain form
+                layer.inplace = False
         self.mode = mode
         space = policy.observation_space
         self.keys = list(space.spaces) if isinstance(space, spaces.Dict) else None

@@ -197,7 +197,8 @@ class _Stack:
     # ------------------------------------------------------------------ one step of every model
     def step(self) -> None:
         lead, models = self.lead, self.models
-        lead.policy.set_training_mode(True)  # the lead's modules run every model's step
+        if not lead.policy.training:  # the lead's modules run every model's step
+            lead.policy.set_training_mode(True)
         for model in models:
             model._update_learning_rate(self.scheduled)  # the same schedule: sets the stacks' rate, logs it per model
         # each model's minibatch and policy draws from its own stream (the buffer draws from the model's generator)
