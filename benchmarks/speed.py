@@ -6,16 +6,17 @@ cheetah-run) with the same batch size, m = 4 advantage samples, one target sampl
 copy every 100 steps:
 
 - ``like-for-like``: a Gaussian policy and a scalar critic, 256x256 (``n_components=1, n_atoms=1``), filter exp,
-  advantage mean. ``sb3_crr`` in fp32 and bf16 (``precision=``); ``d3rlpy``: d3rlpy's CRR with its default networks
-  and our batch size, timed on its ``update`` calls with batches sampled beforehand (``d3rlpy+sample`` adds its own
-  sampling, as its ``fit`` does); ``plain``: ``benchmarks.reference_crr``, the paper's CRR in plain PyTorch, doing
-  the same work, in fp32 and under bf16 autocast;
+  advantage mean. ``sb3_crr`` in fp32, bf16 and (CPU) bf16-matmul (``precision=``); ``d3rlpy``: d3rlpy's CRR with
+  its default networks and our batch size, timed on its ``update`` calls with batches sampled beforehand
+  (``d3rlpy+sample`` adds its own sampling, as its ``fit`` does); ``plain``: ``benchmarks.reference_crr``, the
+  paper's CRR in plain PyTorch, doing the same work, in fp32 and under bf16 autocast;
 - ``paper heads``: the paper's heads (5 mixture components, 21 atoms) on 256x256 networks;
 - ``paper networks``: the paper's heads on its LayerNorm residual networks (``net_arch="paper"``, figure 3);
 - ``bc``: ``filter="bc"`` on the like-for-like networks (its step skips the critic);
 - ``K runs``: K like-for-like models (seeds 0..K-1) trained side by side by ``sb3_crr.multirun.train_many``; one
   step of the row is K model-steps; K = 1 is one model trained alone (8 sequential runs make 8 x its steps);
-- ``compiled`` (``--compile``): like-for-like with ``compile_step`` (mode ``reduce-overhead`` on CUDA: CUDA graphs).
+- ``compiled`` (``--compile``): like-for-like with ``compile_step`` (mode ``reduce-overhead`` on CUDA: CUDA graphs), in
+  fp32, bf16 and (CPU) bf16-matmul.
 
 The recurrent step (RCRR), at each ``--recurrent-shapes`` B x L (B windows of L steps; the paper's sequence batch
 is 128, RL Unplugged's locomotion windows hold 40 steps), with one 256-unit LSTM and a [256] layer after it in
@@ -269,8 +270,10 @@ def make_configs(dataset: OfflineDataset, batch_size: int, device: th.device, ar
     precisions = ("fp32", "bf16")
     # fp16 (with its gradient scaler) is for CUDA; plain and side-by-side runs stay fp32/bf16
     model_precisions = (*precisions, "fp16") if device.type == "cuda" else precisions
+    # bf16-matmul (float32 tensors, oneDNN's products in bfloat16) is for CPUs: like-for-like and compiled rows
+    step_precisions = (*model_precisions, "bf16-matmul") if device.type == "cpu" else model_precisions
     configs = []
-    for precision in model_precisions:
+    for precision in step_precisions:
         configs.append(
             Config(
                 "like-for-like",
@@ -303,7 +306,7 @@ def make_configs(dataset: OfflineDataset, batch_size: int, device: th.device, ar
             configs.append(Config("K runs", "sb3_crr", precision, runner, runs=runs))
     if args.compile:
         mode = "reduce-overhead" if device.type == "cuda" else True
-        for precision in precisions:
+        for precision in (*precisions, "bf16-matmul") if device.type == "cpu" else precisions:
             runner = sb3_crr_runner(dataset, batch_size, device, LIKE_FOR_LIKE, precision=precision, compile_step=mode)
             configs.append(Config("compiled", f"sb3_crr compile_step={mode!r}", precision, runner))
     return configs
@@ -385,9 +388,13 @@ def format_targets(tables: dict[int, tuple[list[Config], dict[str, list[float]]]
             label = Config(group, name, precision, lambda n: None, runs).label
             return med.get(label, float("nan")) * runs
 
-        best = max(rate("like-for-like", "sb3_crr", p) for p in ("fp32", "bf16", "fp16") if p != "fp16" or cuda)
+        step_precisions = ("fp32", "bf16", "fp16") if cuda else ("fp32", "bf16", "bf16-matmul")
+        best = max(rate("like-for-like", "sb3_crr", p) for p in step_precisions)
+        compiled = [med[label] for label in med if label.startswith("compiled: ")]
+        d3rlpy = rate("like-for-like", "d3rlpy", "fp32")
         entries = {
-            "like-for-like sb3_crr (best precision) / d3rlpy update >= 3x": best / rate("like-for-like", "d3rlpy", "fp32"),
+            "like-for-like sb3_crr (best precision) / d3rlpy update >= 3x": best / d3rlpy,
+            "the same with compile_step (best precision)": max(compiled, default=float("nan")) / d3rlpy,
             "paper networks bf16 / fp32 >= 3x": rate("paper networks", "sb3_crr", "bf16")
             / rate("paper networks", "sb3_crr", "fp32"),
             "K=8 in one process / 8 sequential runs (model-steps/s), fp32 >= 2x": rate("K runs", "sb3_crr", "fp32", 8)

@@ -119,8 +119,8 @@ class CRR(OfflineAlgorithm):
         for torch's default mode, or a mode name (``"reduce-overhead"``: CUDA graphs on a GPU). Off by default: on
         CPU it compiles for minutes and gains 1.2-1.6x (benchmarks/results/speed.md); measure it with
         ``benchmarks/speed.py --compile`` before using it
-    :param precision: ``"fp32"``, ``"bf16"`` or ``"fp16"`` (CUDA): the networks' precision in the train step (see
-        ``OfflineAlgorithm``)
+    :param precision: ``"fp32"``, ``"bf16"``, ``"bf16-matmul"`` (CPU) or ``"fp16"`` (CUDA): the networks' precision
+        in the train step (see ``OfflineAlgorithm``)
     :param replay_buffer_kwargs: options of the offline replay buffer, e.g. ``dict(relabel=env.unwrapped.compute_reward)``
         for goal relabelling (see ``OfflineAlgorithm``)
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``n_components``, ``n_atoms``, ``v_min``,

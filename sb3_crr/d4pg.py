@@ -41,8 +41,8 @@ class D4PG(OfflineAlgorithm):
     :param reward_scale: multiply rewards by this before the critic sees them
     :param on_nonfinite: ``"raise"`` (stop with a ``DivergenceError``) or ``"skip"`` a minibatch whose loss or
         gradient is not finite (see ``OfflineAlgorithm``)
-    :param precision: the networks' precision in the train step, ``"fp32"``, ``"bf16"`` or ``"fp16"`` (CUDA):
-        see ``OfflineAlgorithm``
+    :param precision: the networks' precision in the train step, ``"fp32"``, ``"bf16"``, ``"bf16-matmul"`` (CPU) or
+        ``"fp16"`` (CUDA): see ``OfflineAlgorithm``
     :param replay_buffer_kwargs: options of the offline replay buffer, e.g. ``dict(relabel=env.unwrapped.compute_reward)``
         for goal relabelling (see ``OfflineAlgorithm``)
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``n_atoms``, ``v_min``, ``v_max``, ...)

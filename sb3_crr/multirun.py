@@ -35,7 +35,7 @@ from torch.utils._pytree import tree_map
 
 from sb3_crr.batched_linear import batched_linears
 from sb3_crr.offline import CHECK_INTERVAL, OfflineAlgorithm
-from sb3_crr.precision import autocast, full_precision
+from sb3_crr.precision import autocast, fp32_matmul_math, full_precision
 
 Model = TypeVar("Model", bound=OfflineAlgorithm)
 
@@ -205,9 +205,10 @@ class _Stack:
         per_model = [model._step_inputs(model.replay_buffer.sample_indices(lead.batch_size)) for model in models]
         inputs = tree_map(lambda *values: None if values[0] is None else th.stack(values), *per_model)
         in_dims = (0, 0, tree_map(lambda value: None if value is None else 0, inputs))  # None: an input not used
-        with autocast(lead.device, lead._amp_dtype), batched_linears(lead.policy):
-            loss, stats = vmap(self._one, in_dims=in_dims, randomness="error")(self.params, self.buffers, inputs)
-        norms = self._optimize(loss)
+        with fp32_matmul_math(lead._matmul_math):
+            with autocast(lead.device, lead._amp_dtype), batched_linears(lead.policy):
+                loss, stats = vmap(self._one, in_dims=in_dims, randomness="error")(self.params, self.buffers, inputs)
+            norms = self._optimize(loss)
         for model, model_stats, model_norms in zip(models, stats, norms):
             model._step_norms, model._step_finite = model_norms, None
             model._record_step(model_stats)  # the model's logger statistics and divergence guard

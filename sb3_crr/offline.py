@@ -47,7 +47,7 @@ from sb3_crr.datasets.card import dataset_card
 from sb3_crr.divergence import NONFINITE_ACTIONS, DivergenceError, NonFiniteGuard, describe_values
 from sb3_crr.envs import env_for_dataset, make_env
 from sb3_crr.policies import MultiInputPolicy
-from sb3_crr.precision import autocast, autocast_dtype, check_precision, full_precision
+from sb3_crr.precision import autocast, autocast_dtype, check_precision, fp32_matmul_math, full_precision, matmul_math
 from sb3_crr.resume import capture_rng_states, restore_global_rng_states, restore_sampler_state, sampler_seed
 
 # Gradient steps between two divergence checks when learn() is not given a log interval.
@@ -100,7 +100,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         (``train/skipped_minibatches``); a check interval where every minibatch was skipped still raises
     :param precision: the networks' precision in the train step, one of ``sb3_crr.precision.PRECISIONS``:
         ``"bf16"`` (CPUs with AMX or AVX512-BF16, recent GPUs) or ``"fp16"`` (CUDA) run the networks under autocast
-        with float32 weights, optimiser state and losses; where the hardware lacks the units, a warning and fp32.
+        with float32 weights, optimiser state and losses; ``"bf16-matmul"`` (CPU) keeps float32 tensors and computes
+        the matrix products in bfloat16 (faster than autocast where a step is bound by its number of operations,
+        small networks and batches); where the hardware lacks the units, a warning and fp32.
         Saved with the model
     :param replay_buffer_kwargs: options of the ``OfflineReplayBuffer`` the dataset is sampled through (SB3's
         name): ``relabel`` (an env's ``compute_reward``, e.g. ``env.unwrapped.compute_reward`` of a Fetch or maze
@@ -243,6 +245,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         (``sb3_crr.multirun``) draw exactly what each would draw alone, and saved with the model for an exact resume.
         """
         self._amp_dtype = autocast_dtype(self.precision, self.device)
+        self._matmul_math = matmul_math(self.precision, self.device)
         self._grad_scaler = th.amp.GradScaler(self.device.type) if self._amp_dtype is th.float16 else None
         self._generator = th.Generator(device=self.device)
         seed = sampler_seed(self.seed)
@@ -302,7 +305,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         transient = ["_stats_sum", "_stats_count", "_guard", "_step_norms", "_step_finite", "_parameters"]
-        transient += ["_amp_dtype", "_grad_scaler", "_generator"]  # rebuilt from precision and seed; states: resume
+        # rebuilt from precision and seed (their states: the resume state)
+        transient += ["_amp_dtype", "_matmul_math", "_grad_scaler", "_generator"]
         transient.append("replay_buffer_kwargs")  # may hold a function (relabel); relabelled_with is saved instead
         return [*super()._excluded_save_params(), "dataset", "_last_checkpoint", "_last_finite", *transient]
 
@@ -424,14 +428,15 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if not self.policy.training:  # learn() calls train() every step; walking the modules each time costs ~70 µs
             self.policy.set_training_mode(True)
         self._update_learning_rate(self._scheduled_optimizers())
-        for _ in range(gradient_steps):
-            self._step_norms, self._step_finite = None, None
-            with autocast(self.device, self._amp_dtype):  # the networks' forward; _optimize leaves autocast
-                stats = self._train_step(batch_size)
-            self._record_step(stats)
-            self._n_updates += 1
-            if self._n_updates % self.target_update_interval == 0:
-                self._update_targets()
+        with fp32_matmul_math(self._matmul_math):  # forward and backward
+            for _ in range(gradient_steps):
+                self._step_norms, self._step_finite = None, None
+                with autocast(self.device, self._amp_dtype):  # the networks' forward; _optimize leaves autocast
+                    stats = self._train_step(batch_size)
+                self._record_step(stats)
+                self._n_updates += 1
+                if self._n_updates % self.target_update_interval == 0:
+                    self._update_targets()
 
     def _record_step(self, stats: th.Tensor) -> None:
         """Accumulate the step's statistics for the logger and its health for the guard, on the device."""

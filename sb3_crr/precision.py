@@ -6,6 +6,12 @@ The networks' matrix products run in bfloat16 (or float16 on a GPU); the weights
 everything after the networks' outputs (softmax, log-probabilities, the categorical projection, the losses) stay in
 float32. bfloat16 is only worth it on hardware with bfloat16 matrix units: CPUs with AMX or AVX512-BF16, GPUs of
 compute capability 8.0 or more. Elsewhere the model warns and trains in float32.
+
+``"bf16"`` autocasts: activations are stored in bfloat16 and every layer casts its weights, inputs and outputs.
+``"bf16-matmul"`` (CPU) keeps every tensor in float32 and lets oneDNN compute the matrix products in bfloat16 with
+float32 accumulation (``torch.backends.mkldnn.matmul.fp32_precision = "bf16"``, TF32's analogue), set during the
+train step only: no cast operations, so it pays where a step is bound by its number of operations (256x256 networks
+at batch 256: 1.3x over autocast on one core), while autocast wins on large products (benchmarks/results/speed.md).
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch as th
@@ -22,6 +29,7 @@ PRECISIONS: dict[str, str] = {
     "fp32": "float32 everywhere",
     "bf16": "the networks in bfloat16 (autocast), float32 weights, optimiser state and losses",
     "fp16": "the networks in float16 (autocast, CUDA only) with a gradient scaler; float32 weights and losses",
+    "bf16-matmul": "float32 tensors; the matrix products in bfloat16 with float32 accumulation (oneDNN, CPU only)",
 }
 _DTYPES = {"bf16": th.bfloat16, "fp16": th.float16}
 
@@ -47,6 +55,8 @@ def _unsupported_reason(precision: str, device: th.device) -> str | None:
     if precision == "fp32":
         return None
     if device.type == "cuda":
+        if precision == "bf16-matmul":
+            return "bf16-matmul is oneDNN's (CPU); on CUDA use bf16 or fp16"
         if precision == "bf16" and not th.cuda.is_bf16_supported(including_emulation=False):
             return f"GPU {th.cuda.get_device_name(device)} has no bfloat16 units"
         return None
@@ -72,6 +82,33 @@ def autocast_dtype(precision: str, device: th.device) -> th.dtype | None:
         warnings.warn(f"precision={precision!r} is not used: {reason}; training in fp32.", stacklevel=3)
         return None
     return _DTYPES.get(precision)
+
+
+def matmul_math(precision: str, device: th.device) -> str | None:
+    """
+    :return: the ``fp32_precision`` oneDNN's float32 matrix products take in the train step (``"bf16"`` for a
+        supported ``"bf16-matmul"``), or None to leave torch's setting as it is (no warning: ``autocast_dtype`` warns)
+    """
+    if precision != "bf16-matmul" or _unsupported_reason(precision, device) is not None:
+        return None
+    return "bf16"
+
+
+@contextlib.contextmanager
+def fp32_matmul_math(setting: str | None) -> Iterator[None]:
+    """
+    oneDNN's float32 matrix products in ``setting`` (see :func:`matmul_math`) while active; torch's own setting
+    before and after (a process-wide flag: other threads' products follow it meanwhile). A no-op for None.
+    """
+    if setting is None:
+        yield
+        return
+    previous = th.backends.mkldnn.matmul.fp32_precision
+    th.backends.mkldnn.matmul.fp32_precision = setting
+    try:
+        yield
+    finally:
+        th.backends.mkldnn.matmul.fp32_precision = previous
 
 
 def autocast(device: th.device, dtype: th.dtype | None) -> contextlib.AbstractContextManager:

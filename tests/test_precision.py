@@ -94,6 +94,35 @@ def test_precision_without_hardware_support_warns_and_trains_in_fp32(monkeypatch
     model.learn(2)
 
 
+@needs_bf16
+@pytest.mark.filterwarnings("ignore:rewards.*outside the critic's support")
+def test_bf16_matmul_keeps_float32_tensors_and_computes_the_products_in_bfloat16_during_the_step_only():
+    before = th.backends.mkldnn.matmul.fp32_precision
+    full, fast = make_model("fp32"), make_model("bf16-matmul")
+    seen = []
+    layer = fast.critic.q_networks[0][0].net[0]
+    layer.register_forward_hook(lambda module, args, out: seen.append((out.dtype, th.backends.mkldnn.matmul.fp32_precision)))
+    indices = th.arange(0, 200, 3)
+    noise = full._draw_noise(len(indices))
+    stats_full = full._train_on(indices, noise)
+    with precision.fp32_matmul_math(fast._matmul_math):
+        stats_fast = fast._train_on(indices, noise)
+    assert seen and all(entry == (th.float32, "bf16") for entry in seen)
+    th.testing.assert_close(stats_fast, stats_full, rtol=2e-2, atol=2e-2)  # bf16 products, float32 sums
+    assert not th.equal(stats_fast, stats_full)  # the products did change precision
+    fast.learn(3)
+    assert th.backends.mkldnn.matmul.fp32_precision == before  # torch's setting is left as it was
+    assert all(p.dtype == th.float32 for p in fast.policy.parameters()) and th.isfinite(fast._stats_sum).all()
+
+
+def test_bf16_matmul_without_hardware_support_warns_and_trains_in_fp32(monkeypatch):
+    monkeypatch.setattr(precision, "cpu_has_bf16_units", lambda: False)
+    with pytest.warns(UserWarning, match="precision='bf16-matmul' is not used: this CPU has no bfloat16"):
+        model = make_model("bf16-matmul", policy_kwargs=dict(TINY, n_atoms=1))
+    assert model._amp_dtype is None and model._matmul_math is None
+    model.learn(2)
+
+
 def test_fp16_is_for_cuda_and_warns_on_cpu():
     with pytest.warns(UserWarning, match="fp16 is for CUDA devices"):
         model = make_model("fp16", policy_kwargs=dict(TINY, n_atoms=1))
@@ -101,7 +130,7 @@ def test_fp16_is_for_cuda_and_warns_on_cpu():
 
 
 def test_unknown_precision_names_the_choices():
-    with pytest.raises(ValueError, match=r"precision must be one of \['fp32', 'bf16', 'fp16'\]"):
+    with pytest.raises(ValueError, match=r"precision must be one of \['fp32', 'bf16', 'fp16', 'bf16-matmul'\]"):
         make_model("half")
 
 
