@@ -64,6 +64,8 @@ def _(info: Any, in_dims: tuple, x: th.Tensor, weight: th.Tensor, bias: th.Tenso
         out = th.bmm(rows, weight.transpose(1, 2))
     else:
         out = th.baddbmm(stacked(bias, bias_dim)[:, None, :], rows, weight.transpose(1, 2))
+    if x.ndim == 3:  # (K, rows, in): the product's own tensor, not a view (an in-place ReLU on a view of it would
+        return out, 0  # make autograd copy the whole output back into its base)
     return out.view(*x.shape[:-1], weight.shape[1]), 0
 
 
