@@ -2,9 +2,10 @@
 Linear layers of K stacked models as one fused product under ``torch.func.vmap``.
 
 ``vmap`` maps ``F.linear`` with stacked weights to a batched product, a multiplication by 1 and a separate bias
-addition: three passes over the ``(K, rows, out)`` output. ``torch.baddbmm`` adds the bias inside the product. On
+addition: three passes over the ``(K, rows, out)`` output, returned in float32 under bf16 autocast (where a single
+model's layer returns bfloat16). ``torch.baddbmm`` adds the bias inside the product. On
 one CPU core, with K = 8 models of 256x256 layers on 256 rows, a layer takes 3.3 ms through vmap and 2.3 ms as
-``baddbmm`` in float32, 0.79 ms and 0.47 ms in bfloat16 (``sb3_crr.multirun`` steps 1.3-1.6x faster with it in
+``baddbmm`` in float32, 0.79 ms and 0.47 ms in bfloat16 (``sb3_crr.multirun`` steps 1.1-1.6x faster with it in
 bfloat16, benchmarks/results/speed.md).
 
 :func:`batched_linears` routes a module's ``nn.Linear`` layers through the custom operator ``sb3_crr::linear``,

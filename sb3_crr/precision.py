@@ -103,12 +103,13 @@ def fp32_matmul_math(setting: str | None) -> Iterator[None]:
     if setting is None:
         yield
         return
-    previous = th.backends.mkldnn.matmul.fp32_precision
-    th.backends.mkldnn.matmul.fp32_precision = setting
+    matmul = th.backends.mkldnn.matmul  # type: ignore[attr-defined]  # a runtime attribute, absent from torch's stubs
+    previous = matmul.fp32_precision
+    matmul.fp32_precision = setting
     try:
         yield
     finally:
-        th.backends.mkldnn.matmul.fp32_precision = previous
+        matmul.fp32_precision = previous
 
 
 def autocast(device: th.device, dtype: th.dtype | None) -> contextlib.AbstractContextManager:
