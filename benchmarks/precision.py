@@ -1,5 +1,6 @@
 """
-Does bf16 training return what fp32 training returns? The same runs (seed, data, recipe) in both precisions.
+Does bf16 training return what fp32 training returns? The same runs (seed, data, recipe) in each precision
+(``--precisions``: fp32 first, then bf16 by default, or bf16-matmul).
 
 3 seeds x 2 tasks (the embedded cartpole-swingup dataset, benchmarks/data/walker_walk.npz), 10,000 gradient steps,
 batch 256, learning rate 3e-4, 256x256 networks, the ``crr_binary_max`` preset (CWP acting), 10 evaluation
@@ -101,50 +102,56 @@ def _relative_gap(a: list[float], b: list[float]) -> float:
     return float(np.mean(2 * np.abs(x[:n] - y[:n]) / (np.abs(x[:n]) + np.abs(y[:n]) + 1e-12)))
 
 
-def report(runs: list[dict[str, Any]], seeds: list[int], command: str, episodes: int, window: int) -> str:
+def report(
+    runs: list[dict[str, Any]], seeds: list[int], command: str, episodes: int, window: int, precisions: list[str]
+) -> str:
+    """The returns and loss-curve tables of each of ``precisions[1:]`` against ``precisions[0]`` (fp32)."""
+    reference, others = precisions[0], precisions[1:]
     lines = [
-        "# bf16 against fp32: returns and loss curves",
+        f"# {', '.join(others)} against {reference}: returns and loss curves",
         "",
         f"Written by `{command}` (see `benchmarks/precision.py`): preset `{PRESET}`, batch 256, learning rate 3e-4,",
-        f"256x256 networks, the same seeds and data in both precisions; returns are the mean of {episodes} evaluation",
+        f"256x256 networks, the same seeds and data in every precision; returns are the mean of {episodes} evaluation",
         "episodes per run; mean ± standard error over seeds (the paired difference: over the seeds' differences).",
         f"Machine: {machine()}, torch {th.__version__}, Python {platform.python_version()}, one torch thread.",
         "",
-        "| task | steps | fp32 return | bf16 return | bf16 - fp32 (paired) | fp32 train s | bf16 train s |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        f"| task | precision | steps | {reference} return | return | - {reference} (paired) | {reference} train s | train s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     by = {(r["task"], r["precision"], r["seed"]): r for r in runs}
     gaps = []
     for task in TASKS:
-        pairs = [(by.get((task, "fp32", s)), by.get((task, "bf16", s))) for s in seeds]
-        pairs = [(a, b) for a, b in pairs if a and b]
-        if not pairs:
-            continue
-        fp32 = [a["mean_return"] for a, _ in pairs]
-        bf16 = [b["mean_return"] for _, b in pairs]
-        diff = [b - a for a, b in zip(fp32, bf16)]
-        seconds = [statistics.mean(r["train_seconds"] for r in side) for side in zip(*pairs)]
-        lines.append(
-            f"| {task} | {pairs[0][0]['steps']} | {_mean_se(fp32)} | {_mean_se(bf16)} | {_mean_se(diff)} "
-            f"| {seconds[0]:.0f} | {seconds[1]:.0f} |"
-        )
-        for name in LOSSES:
-            same_seed = [_relative_gap(a["curves"][name], b["curves"][name]) for a, b in pairs]
-            across = [_relative_gap(a["curves"][name], c["curves"][name]) for (a, _), (c, _) in zip(pairs, pairs[1:])]
-            final = [(np.mean(a["curves"][name][-10:]), np.mean(b["curves"][name][-10:])) for a, b in pairs]
-            gaps.append((task, name, same_seed, across, final))
+        for other in others:
+            pairs = [(by.get((task, reference, s)), by.get((task, other, s))) for s in seeds]
+            pairs = [(a, b) for a, b in pairs if a and b]
+            if not pairs:
+                continue
+            base = [a["mean_return"] for a, _ in pairs]
+            tried = [b["mean_return"] for _, b in pairs]
+            diff = [b - a for a, b in zip(base, tried)]
+            seconds = [statistics.mean(r["train_seconds"] for r in side) for side in zip(*pairs)]
+            lines.append(
+                f"| {task} | {other} | {pairs[0][0]['steps']} | {_mean_se(base)} | {_mean_se(tried)} | {_mean_se(diff)} "
+                f"| {seconds[0]:.0f} | {seconds[1]:.0f} |"
+            )
+            for name in LOSSES:
+                same_seed = [_relative_gap(a["curves"][name], b["curves"][name]) for a, b in pairs]
+                across = [_relative_gap(a["curves"][name], c["curves"][name]) for (a, _), (c, _) in zip(pairs, pairs[1:])]
+                final = [(np.mean(a["curves"][name][-10:]), np.mean(b["curves"][name][-10:])) for a, b in pairs]
+                gaps.append((task, other, name, same_seed, across, final))
     lines += [
         "",
         f"Loss curves: the relative gap mean |a - b| / ((|a| + |b|) / 2) over the {window}-step windows of a run,",
-        "between bf16 and fp32 of the same seed, and between fp32 runs of two different seeds (the noise reference);",
-        f"the last {10 * window} steps' mean loss of each precision (mean over seeds).",
+        f"between a precision and {reference} of the same seed, and between {reference} runs of two different seeds (the",
+        f"noise reference); the last {10 * window} steps' mean loss of each precision (mean over seeds).",
         "",
-        "| task | loss | gap bf16 vs fp32, same seed | gap fp32 vs fp32, other seed | final fp32 | final bf16 |",
-        "|---|---|---:|---:|---:|---:|",
+        f"| task | precision | loss | gap vs {reference}, same seed | gap {reference} vs {reference}, other seed "
+        f"| final {reference} | final |",
+        "|---|---|---|---:|---:|---:|---:|",
     ]
-    for task, name, same_seed, across, final in gaps:
+    for task, other, name, same_seed, across, final in gaps:
         lines.append(
-            f"| {task} | {name} | {statistics.mean(same_seed):.3f} | "
+            f"| {task} | {other} | {name} | {statistics.mean(same_seed):.3f} | "
             f"{statistics.mean(across) if across else float('nan'):.3f} | "
             f"{np.mean([f[0] for f in final]):.4g} | {np.mean([f[1] for f in final]):.4g} |"
         )
@@ -158,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=10_000)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--window", type=int, default=100, help="gradient steps per point of the loss curves")
+    parser.add_argument(
+        "--precisions", nargs="+", default=["fp32", "bf16"], help="the reference (fp32) first, then those compared with it"
+    )
     parser.add_argument("--runs", type=pathlib.Path, default=RUNS)
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS)
     args = parser.parse_args(argv)
@@ -165,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     done = {(r["task"], r["precision"], r["seed"], r["steps"]) for r in _load(args.runs)}
     for task in args.tasks:
         for seed in args.seeds:
-            for precision in ("fp32", "bf16"):
+            for precision in args.precisions:
                 if (task, precision, seed, args.steps) in done:
                     continue
                 result = run(task, precision, seed, args.steps, args.episodes, args.window)
@@ -177,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                     file.write(json.dumps(result) + "\n")
     runs = [r for r in _load(args.runs) if r["steps"] == args.steps and r["task"] in args.tasks]
     command = " ".join(["python", "-m", "benchmarks.precision", *(argv if argv is not None else sys.argv[1:])])
-    args.out.write_text(report(runs, args.seeds, command, args.episodes, args.window))
+    args.out.write_text(report(runs, args.seeds, command, args.episodes, args.window, args.precisions))
     print(f"written to {args.out}")
     return 0
 
