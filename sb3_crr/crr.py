@@ -130,8 +130,8 @@ class CRR(OfflineAlgorithm):
         for torch's default mode, or a mode name (``"reduce-overhead"``: CUDA graphs on a GPU). Off by default: on
         CPU it compiles for minutes and gains 1.2-1.6x (benchmarks/results/speed.md); measure it with
         ``benchmarks/speed.py --compile`` before using it
-    :param precision: ``"fp32"``, ``"bf16"`` or ``"fp16"`` (CUDA): the networks' precision in the train step (see
-        ``OfflineAlgorithm``)
+    :param precision: ``"fp32"``, ``"bf16"``, ``"bf16-matmul"`` (CPU) or ``"fp16"`` (CUDA): the networks' precision
+        in the train step (see ``OfflineAlgorithm``)
     :param replay_buffer_kwargs: options of the offline replay buffer, e.g. ``dict(relabel=env.unwrapped.compute_reward)``
         for goal relabelling (see ``OfflineAlgorithm``)
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``n_components``, ``n_atoms``, ``v_min``,
@@ -537,4 +537,7 @@ def _stats(
 ) -> th.Tensor:
     """:return: the ``_STATS`` values of a step (means over its real steps ``S``), one tensor on the device."""
     per_step = (q_data, adv, weights, (weights > 0).to(weights.dtype), spread.detach())
-    return th.stack([critic_loss.detach(), actor_loss.detach(), *(losses.masked_mean(value, mask) for value in per_step)])
+    step_losses = th.stack([critic_loss.detach(), actor_loss.detach()])
+    if mask is None:  # every step is real: the five means as one reduction
+        return th.cat([step_losses, th.stack(per_step).flatten(1).mean(dim=1)])
+    return th.cat([step_losses, th.stack([losses.masked_mean(value, mask) for value in per_step])])

@@ -47,7 +47,7 @@ from sb3_crr.datasets.card import dataset_card
 from sb3_crr.divergence import NONFINITE_ACTIONS, DivergenceError, NonFiniteGuard, describe_values
 from sb3_crr.envs import env_for_dataset, make_env
 from sb3_crr.policies import MultiInputLstmPolicy, MultiInputPolicy
-from sb3_crr.precision import autocast, autocast_dtype, check_precision, full_precision
+from sb3_crr.precision import autocast, autocast_dtype, check_precision, fp32_matmul_math, full_precision, matmul_math
 from sb3_crr.resume import capture_rng_states, restore_global_rng_states, restore_sampler_state, sampler_seed
 
 # Gradient steps between two divergence checks when learn() is not given a log interval.
@@ -100,7 +100,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         (``train/skipped_minibatches``); a check interval where every minibatch was skipped still raises
     :param precision: the networks' precision in the train step, one of ``sb3_crr.precision.PRECISIONS``:
         ``"bf16"`` (CPUs with AMX or AVX512-BF16, recent GPUs) or ``"fp16"`` (CUDA) run the networks under autocast
-        with float32 weights, optimiser state and losses; where the hardware lacks the units, a warning and fp32.
+        with float32 weights, optimiser state and losses; ``"bf16-matmul"`` (CPU) keeps float32 tensors and computes
+        the matrix products in bfloat16 (faster than autocast where a step is bound by its number of operations,
+        small networks and batches); where the hardware lacks the units, a warning and fp32.
         Saved with the model
     :param replay_buffer_kwargs: options of the ``OfflineReplayBuffer`` the dataset is sampled through (SB3's
         name): ``relabel`` (an env's ``compute_reward``, e.g. ``env.unwrapped.compute_reward`` of a Fetch or maze
@@ -243,6 +245,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         (``sb3_crr.multirun``) draw exactly what each would draw alone, and saved with the model for an exact resume.
         """
         self._amp_dtype = autocast_dtype(self.precision, self.device)
+        self._matmul_math = matmul_math(self.precision, self.device)
         self._grad_scaler = th.amp.GradScaler(self.device.type) if self._amp_dtype is th.float16 else None
         self._generator = th.Generator(device=self.device)
         seed = sampler_seed(self.seed)
@@ -302,7 +305,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         transient = ["_stats_sum", "_stats_count", "_guard", "_step_norms", "_step_finite", "_parameters"]
-        transient += ["_amp_dtype", "_grad_scaler", "_generator"]  # rebuilt from precision and seed; states: resume
+        # rebuilt from precision and seed (their states: the resume state)
+        transient += ["_amp_dtype", "_matmul_math", "_grad_scaler", "_generator"]
         transient.append("replay_buffer_kwargs")  # may hold a function (relabel); relabelled_with is saved instead
         return [*super()._excluded_save_params(), "dataset", "_last_checkpoint", "_last_finite", *transient]
 
@@ -421,21 +425,23 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         assert self.replay_buffer is not None
-        self.policy.set_training_mode(True)
+        if not self.policy.training:  # learn() calls train() every step; walking the modules each time costs ~70 µs
+            self.policy.set_training_mode(True)
         self._update_learning_rate(self._scheduled_optimizers())
-        for _ in range(gradient_steps):
-            self._step_norms, self._step_finite = None, None
-            with autocast(self.device, self._amp_dtype):  # the networks' forward; _optimize leaves autocast
-                stats = self._train_step(batch_size)
-            self._record_step(stats)
-            self._n_updates += 1
-            if self._n_updates % self.target_update_interval == 0:
-                self._update_targets()
+        with fp32_matmul_math(self._matmul_math):  # forward and backward
+            for _ in range(gradient_steps):
+                self._step_norms, self._step_finite = None, None
+                with autocast(self.device, self._amp_dtype):  # the networks' forward; _optimize leaves autocast
+                    stats = self._train_step(batch_size)
+                self._record_step(stats)
+                self._n_updates += 1
+                if self._n_updates % self.target_update_interval == 0:
+                    self._update_targets()
 
     def _record_step(self, stats: th.Tensor) -> None:
         """Accumulate the step's statistics for the logger and its health for the guard, on the device."""
         norms = self._step_norms if self._step_norms is not None else stats.new_zeros(len(self.optimizer_owners) + 1)
-        values = th.cat([stats, norms.to(stats.dtype)])
+        values = th.cat([stats, norms.to(stats.dtype)])  # a fresh tensor: the guard keeps it
         if self.on_nonfinite == "skip" and self._step_finite is not None:
             kept = self._step_finite
             self._stats_sum += th.where(kept, stats, th.zeros_like(stats))
@@ -473,7 +479,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             if scaler is not None:
                 self._unscale(trained, loss, scaler)
             # the gradient norms and the loss (a constant inf in a loss has a finite gradient): what the guard checks
-            norms = th.stack([*(self._gradient_norm(model) for model in owners), loss.detach().float()])
+            norms = th.cat([self._gradient_norms(owners), loss.detach().float()[None]])
             finite = self._track_health(norms)
             self._step(trained, finite)
 
@@ -483,14 +489,26 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._parameters[id(model)] = list(model.parameters())
         return self._parameters[id(model)]
 
-    def _gradient_norm(self, model: th.nn.Module) -> th.Tensor:
-        """The total gradient norm of ``model``, clipped to ``max_grad_norm`` when set (the norm before clipping)."""
-        parameters = [p for p in self._parameters_of(model) if p.grad is not None]
-        if not parameters:  # a network this step does not train; torch's norm of nothing is a CPU tensor
-            return th.zeros((), device=self.device)
-        if self.max_grad_norm is not None:
-            return th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
-        return th.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
+    def _gradient_norms(self, models: list[th.nn.Module]) -> th.Tensor:
+        """
+        ``(len(models),)`` each network's total gradient norm (0 for one without gradients), each clipped to
+        ``max_grad_norm`` when set (the norms before clipping). The same arithmetic as torch's ``clip_grad_norm_``
+        (a norm per tensor, then the norm of those), for all networks in one ``_foreach_norm``: torch's helpers sort
+        the tensors by device and dtype in Python at every call, which costs more than the norms of small networks.
+        """
+        grads = [[p.grad for p in self._parameters_of(model) if p.grad is not None] for model in models]
+        every = [grad for model_grads in grads for grad in model_grads]
+        if not every:
+            return th.zeros(len(models), device=self.device)
+        per_tensor = th.stack(th._foreach_norm(every))
+        norms, start = [], 0
+        for model_grads in grads:
+            norm = th.linalg.vector_norm(per_tensor[start : start + len(model_grads)])  # 0 for no gradients
+            start += len(model_grads)
+            if self.max_grad_norm is not None and model_grads:
+                th._foreach_mul_(model_grads, th.clamp(self.max_grad_norm / (norm + 1e-6), max=1.0))
+            norms.append(norm)
+        return th.stack(norms)
 
     def _unscale(self, trained: list[Any], loss: th.Tensor, scaler: th.amp.GradScaler) -> None:
         """
