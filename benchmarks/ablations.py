@@ -62,6 +62,9 @@ FACTORS: dict[str, dict[str, Any]] = {
     "tanh_means": dict(policy_kwargs=dict(tanh_means=True)),
     "scalar_critic_tanh_means": dict(policy_kwargs=dict(n_atoms=1, tanh_means=True)),
     "scalar_critic_normalize_observations": dict(normalize_observations=True, policy_kwargs=dict(n_atoms=1)),
+    # the base's [0, 100] narrowed to what small rewards imply (cheetah-run's data: r_max 0.37, r_max / (1 - γ) = 37;
+    # its largest discounted return-to-go is 26.6), 21 atoms either way: 2.5 times the resolution
+    "support_0_40": dict(policy_kwargs=dict(v_max=40.0)),
 }
 
 
