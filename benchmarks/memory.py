@@ -45,6 +45,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
+from benchmarks.report import write_generated
 from benchmarks.stats import format_mean_se
 from sb3_crr import ABM, CRR, OfflineDataset
 from sb3_crr.evaluation import evaluate
@@ -246,7 +247,7 @@ def write_table(args: argparse.Namespace) -> str:
             cells.append(format_mean_se(differences, digits=3) if differences else "")
         lines.append(f"| {delay} | {len(seeds)} | {behaviour / args.episodes_in_dataset:.3f} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
-    (args.out / "memory.md").write_text(text)
+    write_generated(args.out / "memory.md", text)
     return text
 
 

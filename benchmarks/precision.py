@@ -29,6 +29,7 @@ import torch as th
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from benchmarks.paper_tables import TASKS
+from benchmarks.report import write_generated
 from benchmarks.speed import machine
 from benchmarks.stats import format_mean_se
 
@@ -187,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                     file.write(json.dumps(result) + "\n")
     runs = [r for r in _load(args.runs) if r["steps"] == args.steps and r["task"] in args.tasks]
     command = " ".join(["python", "-m", "benchmarks.precision", *(argv if argv is not None else sys.argv[1:])])
-    args.out.write_text(report(runs, args.seeds, command, args.episodes, args.window, args.precisions))
+    write_generated(args.out, report(runs, args.seeds, command, args.episodes, args.window, args.precisions))
     print(f"written to {args.out}")
     return 0
 

@@ -46,6 +46,25 @@ CRR_PRESETS = [name for name in PRESET_ORDER if name.startswith("crr_") and "kst
 
 
 # ---------------------------------------------------------------------------------------------------- scores
+HAND_WRITTEN = "## Reading"  # a generated report keeps its hand-written section from this heading on
+
+
+def write_generated(path: pathlib.Path, text: str) -> None:
+    """
+    Write a generated report to ``path``, keeping the hand-written part of the file already there: everything from
+    its first line that starts with ``HAND_WRITTEN`` on follows the new text.
+
+    :param path: the report's file
+    :param text: the generated part
+    """
+    kept = ""
+    if path.exists():
+        old = path.read_text()
+        at = old.find("\n" + HAND_WRITTEN)
+        kept = old[at + 1 :] if at >= 0 else (old if old.startswith(HAND_WRITTEN) else "")
+    path.write_text(text.rstrip("\n") + "\n\n" + kept if kept else text)
+
+
 def _ordered(names: Sequence[str], order: Sequence[str]) -> list[str]:
     known = [name for name in order if name in names]
     return known + sorted(set(names) - set(known))

@@ -323,3 +323,14 @@ def test_a_claim_about_the_hard_tasks_says_so_on_the_papers_easy_ones() -> None:
     claims = (Claim("**BC worse on the hard tasks**", (Comparison("bc", "crr_binary"),), "worse", hard_tasks_only=True),)
     lines = check_claims(rows, ["walker-walk"], ["crr_binary"], {"walker-walk": 10.0}, claims).splitlines()
     assert lines[1].endswith("**confirmed** (an easy task in the paper)")
+
+
+def test_a_regenerated_report_keeps_its_hand_written_reading(tmp_path) -> None:
+    from benchmarks.report import write_generated
+
+    path = tmp_path / "report.md"
+    write_generated(path, "# table\n\n| a |\n")
+    assert path.read_text() == "# table\n\n| a |\n"
+    path.write_text(path.read_text() + "\n## Reading (by hand)\n\nwhat the numbers mean\n")
+    write_generated(path, "# table\n\n| b |\n")
+    assert path.read_text() == "# table\n\n| b |\n\n## Reading (by hand)\n\nwhat the numbers mean\n"
