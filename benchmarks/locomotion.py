@@ -53,10 +53,11 @@ def run(args: argparse.Namespace) -> None:
     import torch as th
 
     th.set_num_threads(1)
+    batch_sizes = {TASK: args.batch_size, RECURRENT_TASK: args.sequence_batch_size}
+    tasks = {"all": (TASK, RECURRENT_TASK), "feedforward": (TASK,), "recurrent": (RECURRENT_TASK,)}[args.agents]
     grid = []
-    for task, batch_size in ((TASK, args.batch_size), (RECURRENT_TASK, args.sequence_batch_size)):
-        if task == TASK and args.agents == "recurrent" or task == RECURRENT_TASK and args.agents == "feedforward":
-            continue
+    for task in tasks:
+        batch_size = batch_sizes[task]
         protocol = paper_tables.Protocol(args.steps, args.snapshot_interval, args.n_episodes, batch_size, args.n_eval_envs)
         grid += paper_tables.make_grid(list(PRESETS), [paper_tables.parse_task(task)], args.seeds, protocol)
     outcomes = paper_tables.run_grid(grid, args.out / "results.csv", backend="local")
