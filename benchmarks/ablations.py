@@ -65,6 +65,10 @@ FACTORS: dict[str, dict[str, Any]] = {
     # the base's [0, 100] narrowed to what small rewards imply (cheetah-run's data: r_max 0.37, r_max / (1 - γ) = 37;
     # its largest discounted return-to-go is 26.6), 21 atoms either way: 2.5 times the resolution
     "support_0_40": dict(policy_kwargs=dict(v_max=40.0)),
+    # Acme's LayerNormMLP torso on the critic (LayerNorm and tanh after its first layer)
+    "critic_layer_norm": dict(policy_kwargs=dict(critic_layer_norm=True)),
+    # two critics, the TD target from their minimum
+    "two_critics": dict(policy_kwargs=dict(n_critics=2)),
 }
 
 

@@ -101,6 +101,21 @@ def test_save_load_gives_identical_predictions(env, dataset, tmp_path):
     assert again.num_timesteps == 25
 
 
+def test_critic_layer_norm_is_in_the_critic_only_and_survives_save_load(env, dataset, tmp_path):
+    model = tiny(env, dataset, policy_kwargs=dict(critic_layer_norm=True)).learn(20)
+    critic_norms = [m for m in model.policy.critic.modules() if isinstance(m, th.nn.LayerNorm)]
+    assert len(critic_norms) == 1 and not any(isinstance(m, th.nn.LayerNorm) for m in model.policy.actor.modules())
+    for param in model.policy.parameters():
+        assert th.isfinite(param).all()
+    model.save(tmp_path / "model")
+    loaded = CRR.load(tmp_path / "model")
+    assert any(isinstance(m, th.nn.LayerNorm) for m in loaded.policy.critic_target.modules())
+    obs = np.stack([env.observation_space.sample() for _ in range(4)])
+    assert np.array_equal(loaded.predict(obs, mode="deterministic")[0], model.predict(obs, mode="deterministic")[0])
+    with pytest.raises(ValueError, match="critic_layer_norm"):
+        tiny(env, dataset, policy_kwargs=dict(net_arch="paper", critic_layer_norm=True))
+
+
 def test_same_seed_gives_identical_parameters(env, dataset):
     first = tiny(env, dataset).learn(40)
     second = tiny(BoxEnv(), dataset).learn(40)

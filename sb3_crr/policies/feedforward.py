@@ -20,7 +20,7 @@ from torch import nn
 from sb3_crr import losses
 from sb3_crr.acting import ACTING_MODES, choose_actions
 from sb3_crr.distributions import GaussianMixture
-from sb3_crr.networks import make_body
+from sb3_crr.networks import PAPER, make_body
 from sb3_crr.policies.base import NetArch, NormalizedModel, OfflinePolicy
 
 
@@ -224,6 +224,8 @@ class CRRPolicy(OfflinePolicy):
     :param v_min: lowest atom (paper: 0)
     :param v_max: highest atom (paper: 100)
     :param n_critics: critics in the ensemble; the TD target uses the minimum
+    :param critic_layer_norm: the critic's first layer is followed by LayerNorm and tanh (Acme's ``LayerNormMLP``;
+        an MLP ``net_arch`` only: the paper's network has its own LayerNorm)
     :param acting_mode: how ``predict(deterministic=True)`` acts, one of ``sb3_crr.acting.ACTING_MODES``
         (``predict(deterministic=False)`` samples the policy)
     :param cwp_beta: temperature of CWP's softmax over Q
@@ -258,6 +260,7 @@ class CRRPolicy(OfflinePolicy):
         v_min: float = 0.0,
         v_max: float = 100.0,
         n_critics: int = 1,
+        critic_layer_norm: bool = False,
         acting_mode: str = "deterministic",
         cwp_beta: float = 1.0,
         n_action_samples: int = 4,
@@ -288,7 +291,19 @@ class CRRPolicy(OfflinePolicy):
         self.actor_kwargs = dict(
             net_arch=self.arch("pi"), n_components=n_components, init_std=init_std, min_std=min_std, tanh_means=tanh_means
         )
-        self.critic_kwargs = dict(net_arch=self.arch("qf"), n_atoms=n_atoms, v_min=v_min, v_max=v_max, n_critics=n_critics)
+        if critic_layer_norm and self.arch("qf") == PAPER:
+            raise ValueError(
+                "critic_layer_norm=True is for an MLP critic; the paper's critic network (net_arch='paper') has its "
+                "own LayerNorm: drop critic_layer_norm or give net_arch a list of layer sizes"
+            )
+        self.critic_kwargs = dict(
+            net_arch=self.arch("qf"),
+            n_atoms=n_atoms,
+            v_min=v_min,
+            v_max=v_max,
+            n_critics=n_critics,
+            layer_norm=critic_layer_norm,
+        )
         self.cwp_beta = cwp_beta
         self.n_action_samples = n_action_samples
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
@@ -338,6 +353,7 @@ class CRRPolicy(OfflinePolicy):
             v_min=self.critic_kwargs["v_min"],
             v_max=self.critic_kwargs["v_max"],
             n_critics=self.critic_kwargs["n_critics"],
+            critic_layer_norm=self.critic_kwargs["layer_norm"],
             cwp_beta=self.cwp_beta,
             n_action_samples=self.n_action_samples,
         )

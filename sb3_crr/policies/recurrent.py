@@ -143,7 +143,9 @@ class RecurrentCritic(_RecurrentModel, DistributionalCritic):
             self.core = _lstm_core(features_dim, lstm_hidden_size, n_lstm_layers, net_arch, 400, lstm_kwargs)
 
     def _make_body(self, input_dim: int, net_arch: list[int] | str, activation_fn: type[nn.Module]) -> nn.Module:
-        return Torso(input_dim, 400) if net_arch == PAPER else make_body(input_dim, net_arch, activation_fn)
+        if net_arch == PAPER:
+            return Torso(input_dim, 400)
+        return make_body(input_dim, net_arch, activation_fn, layer_norm=self.layer_norm)
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor, n_members: int | None = None) -> th.Tensor:
         raise TypeError("a recurrent critic reads a history: unroll() the observations, then head(hidden, actions)")
