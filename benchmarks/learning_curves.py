@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import d3rlpy_baselines, paper_tables, report, stats
-from sb3_crr.acting import ACTING_MODES, DEFAULT_ACTING_MODE
+from sb3_crr.acting import ACTING_MODES, DEFAULT_ACTING_MODE, DEFAULT_BC_ACTING_MODE, needs_critic
 from sb3_crr.presets import preset
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -40,7 +40,8 @@ DEFAULT_MODE: str = DEFAULT_ACTING_MODE  # "CRR with its defaults, acting includ
 AGENTS: dict[str, tuple[str, dict[str, Any], tuple[str, ...]]] = {
     "crr_binary_max": ("sb3_crr", dict(filter="binary", advantage="max"), tuple(ACTING_MODES)),
     "crr_exp": ("sb3_crr", dict(filter="exp", advantage="mean"), tuple(ACTING_MODES)),
-    "bc": ("sb3_crr", dict(filter="bc"), tuple(ACTING_MODES)),
+    # BC trains no critic unless its own acting mode needs one: it is scored in the modes that act without a critic
+    "bc": ("sb3_crr", dict(filter="bc"), tuple(mode for mode in ACTING_MODES if not needs_critic(mode))),
     "d3rlpy_crr": (
         "d3rlpy",
         dict(crr_kwargs=dict(weight_type="binary", advantage_type="max")),
@@ -100,7 +101,9 @@ def _mean_se(values: dict[int, float]) -> tuple[float, float]:
 
 
 def _is_default(agent: str, mode: str) -> bool:
-    return agent in AGENTS and AGENTS[agent][0] == "sb3_crr" and mode == DEFAULT_MODE
+    if agent not in AGENTS or AGENTS[agent][0] != "sb3_crr":
+        return False
+    return mode == (DEFAULT_BC_ACTING_MODE if AGENTS[agent][1].get("filter") == "bc" else DEFAULT_MODE)
 
 
 def _cell(values: dict[int, float] | None) -> str:
@@ -213,7 +216,7 @@ def write_plot(table: Curves, tasks: Sequence[str], out: pathlib.Path, dataset_m
         ("crr_binary_max", DEFAULT_MODE),
         ("crr_binary_max", "deterministic"),
         ("crr_exp", DEFAULT_MODE),
-        ("bc", DEFAULT_MODE),
+        ("bc", DEFAULT_BC_ACTING_MODE),
         ("d3rlpy_crr", d3rlpy_baselines.PREDICT),
         ("d3rlpy_crr", "deterministic"),
         ("d3rlpy_bc", d3rlpy_baselines.PREDICT),
@@ -279,7 +282,7 @@ def write_report(out: pathlib.Path) -> str:
             tasks,
             steps[-1],
             [
-                (ours, ("bc", DEFAULT_MODE)),
+                (ours, ("bc", DEFAULT_BC_ACTING_MODE)),
                 (ours, ("d3rlpy_bc", d3rlpy_baselines.PREDICT)),
                 (("crr_binary_max", "cwp"), ("crr_binary_max", "deterministic")),
                 (("crr_binary_max", "cwp_stochastic"), ("crr_binary_max", "stochastic")),

@@ -34,6 +34,9 @@ ACTING_MODES: dict[str, str] = {
 DEFAULT_ACTING_MODE = "cwp"
 #: ... and for Discrete actions: π's most likely action (their "cwp" would ignore π, see DISCRETE_ACTING_MODES).
 DEFAULT_DISCRETE_ACTING_MODE = "deterministic"
+#: ... and for BC (``filter="bc"``), as the tables' BC column: its policy's most likely action (CWP would need a critic,
+#: which BC trains only when its acting mode uses one).
+DEFAULT_BC_ACTING_MODE = "deterministic"
 
 #: What each mode means for Discrete actions (a categorical policy and a critic Q(s, ·) over all actions).
 DISCRETE_ACTING_MODES: dict[str, str] = {

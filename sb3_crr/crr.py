@@ -10,7 +10,13 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEnv, ReplayBufferSamples, Schedule
 
 from sb3_crr import losses
-from sb3_crr.acting import DEFAULT_ACTING_MODE, DEFAULT_DISCRETE_ACTING_MODE, check_acting_mode, needs_critic
+from sb3_crr.acting import (
+    DEFAULT_ACTING_MODE,
+    DEFAULT_BC_ACTING_MODE,
+    DEFAULT_DISCRETE_ACTING_MODE,
+    check_acting_mode,
+    needs_critic,
+)
 from sb3_crr.buffers import SequenceSamples
 from sb3_crr.distributions import MixtureDraws
 from sb3_crr.offline import OfflineAlgorithm
@@ -244,8 +250,10 @@ class CRR(OfflineAlgorithm):
         self.compile_step = compile_step
         if acting_mode is None:
             discrete = isinstance(getattr(self, "action_space", None), spaces.Discrete)
-            # BC acts by its policy, as the tables' BC column: CWP would need a critic that BC does not train
-            acting_mode = DEFAULT_DISCRETE_ACTING_MODE if discrete or filter == "bc" else DEFAULT_ACTING_MODE
+            if discrete:
+                acting_mode = DEFAULT_DISCRETE_ACTING_MODE
+            else:
+                acting_mode = DEFAULT_BC_ACTING_MODE if filter == "bc" else DEFAULT_ACTING_MODE
         self.policy_kwargs.update(acting_mode=acting_mode, cwp_beta=cwp_beta, n_action_samples=n_action_samples)
         if _init_setup_model:
             self._setup_model()

@@ -9,7 +9,7 @@ import pytest
 
 from benchmarks import ablations, learning_curves, paper_tables
 from benchmarks.rows import COLUMNS, append_rows, read_rows
-from sb3_crr.acting import ACTING_MODES
+from sb3_crr.acting import ACTING_MODES, DEFAULT_BC_ACTING_MODE, needs_critic
 from sb3_crr.datasets import OfflineDataset, write_npz
 
 
@@ -51,13 +51,21 @@ def test_learning_curve_ratios_and_pairs(tmp_path):
         for step in (5000, 10000):
             rows.append(_row("crr_binary_max", "cartpole-swingup", seed, step, learning_curves.DEFAULT_MODE, 240.0))
             rows.append(_row("d3rlpy_crr", "cartpole-swingup", seed, step, "predict", 200.0))
-            rows.append(_row("bc", "cartpole-swingup", seed, step, learning_curves.DEFAULT_MODE, 100.0 + 10 * seed))
+            rows.append(_row("bc", "cartpole-swingup", seed, step, DEFAULT_BC_ACTING_MODE, 100.0 + 10 * seed))
     append_rows(tmp_path / "results.csv", rows)
     text = learning_curves.write_report(tmp_path)
     assert "| cartpole-swingup | 240 / 200 = **1.20x** | 240 / 200 = **1.20x** |" in text
     assert "| mean ratio | 1.20x over 1 task | 1.20x over 1 task |" in text
     assert "+130 ± 6 (better)" in text  # CRR − BC: two agents' models, so the SE is unpaired: sqrt(100 / 3)
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
+    # BC trains no critic for CWP: it is scored only in the modes that act without one
+    bc_modes = [
+        mode
+        for _, mode in learning_curves.make_runs(
+            ["bc"], [("t", "Pendulum-v1", "d.npz")], [0], paper_tables.Protocol(10, 5, 1)
+        )[0].outputs
+    ]
+    assert DEFAULT_BC_ACTING_MODE in bc_modes and not any(needs_critic(mode) for mode in bc_modes)
 
 
 @pytest.fixture(scope="module")
