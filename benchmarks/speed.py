@@ -149,6 +149,7 @@ def make_crr(
         max_weight=MAX_WEIGHT,
         n_action_samples=N_SAMPLES,
         target_update_interval=TARGET_INTERVAL,
+        normalize_observations=False,  # like d3rlpy's CRR and the plain loop: raw observations
         policy_kwargs=dict(policy_kwargs),
         device=device,
         seed=seed,

@@ -127,7 +127,9 @@ class CRR(OfflineAlgorithm):
         ``deterministic=True`` still draws; ``"deterministic"`` gives a fixed action), and ``"deterministic"`` (π's
         most likely action) for Discrete actions and for BC (``filter="bc"``: no critic to train, feed-forward)
     :param cwp_beta: the temperature of CWP's softmax over Q (the paper uses 1, as for the filter's ``beta``)
-    :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
+    :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model);
+        None (default): for flat vector observations (a Box that is not an image), not for images or Dict observations
+        (``sb3_crr.offline.normalizes_by_default``). The paper trains on raw observations (``preset("paper")``)
     :param reward_scale: multiply rewards by this before the critic sees them
     :param on_nonfinite: ``"raise"``: a non-finite loss, gradient or statistic stops training with a
         ``DivergenceError``; ``"skip"``: such minibatches leave the networks untouched and are counted
@@ -186,7 +188,7 @@ class CRR(OfflineAlgorithm):
         max_grad_norm: float | None = None,
         acting_mode: str | None = None,
         cwp_beta: float = 1.0,
-        normalize_observations: bool = False,
+        normalize_observations: bool | None = None,
         reward_scale: float = 1.0,
         on_nonfinite: str = "raise",
         compile_step: bool | str = False,

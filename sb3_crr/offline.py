@@ -56,6 +56,17 @@ CHECK_INTERVAL = 1000
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
 
+def normalizes_by_default(space: spaces.Space | None) -> bool:
+    """
+    Whether ``normalize_observations=None`` normalises: for flat vector observations (a Box that is not an image),
+    where it helps CRR on every task we measured (benchmarks/results/ablations/five_tasks/); images keep their own
+    scaling (``normalize_images``) and Dict observations are the user's to normalise.
+
+    :param space: the observation space (None before it is known: no)
+    """
+    return isinstance(space, spaces.Box) and not is_image_space(space, check_channels=False)
+
+
 class OfflineAlgorithm(OffPolicyAlgorithm):
     """
     An off-policy algorithm that learns from a dataset only; the env is never stepped.
@@ -93,7 +104,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     :param target_update_interval: gradient steps between target updates
     :param tau: 1.0 copies the online networks into the targets; ``tau < 1`` mixes them in softly
     :param max_grad_norm: clip each network's gradient norm, or None for no clipping
-    :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
+    :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model);
+        None: for flat vector (non-image Box) observations only, ``normalizes_by_default``
     :param reward_scale: multiply rewards by this before the critic sees them
     :param on_nonfinite: ``"raise"`` (stop with a ``DivergenceError``) or ``"skip"``: leave parameters and optimiser
         states untouched on a minibatch whose loss or gradient is not finite, and count it
@@ -135,7 +147,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         target_update_interval: int = 100,
         tau: float = 1.0,
         max_grad_norm: float | None = None,
-        normalize_observations: bool = False,
+        normalize_observations: bool | None = False,
         reward_scale: float = 1.0,
         on_nonfinite: str = "raise",
         precision: str = "fp32",
@@ -197,6 +209,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.dataset_card: dict[str, Any] | None = None  # of the dataset it learnt from, for the hub
         self.target_update_interval = target_update_interval
         self.max_grad_norm = max_grad_norm
+        if normalize_observations is None:
+            normalize_observations = normalizes_by_default(getattr(self, "observation_space", None))
         self.normalize_observations = normalize_observations
         self.reward_scale = reward_scale
         self.on_nonfinite = on_nonfinite
