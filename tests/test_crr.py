@@ -49,6 +49,18 @@ def test_options_train_without_nan(env, dataset, kwargs):
         assert th.isfinite(param).all()
 
 
+def test_flat_observations_are_normalised_by_default_and_raw_on_request(env, dataset, tmp_path):
+    model = tiny(env, dataset)
+    assert model.normalize_observations is True and model.policy.observation_statistics_set()
+    mean = dataset.observations.mean(axis=0)
+    actor_normalizer = model.policy.actor.normalizer
+    assert np.allclose(actor_normalizer.mean.cpu().numpy(), mean, atol=1e-5)
+    raw = tiny(env, dataset, normalize_observations=False)
+    assert raw.normalize_observations is False and not raw.policy.observation_statistics_set()
+    raw.save(tmp_path / "raw")
+    assert CRR.load(tmp_path / "raw").normalize_observations is False  # a saved setting is kept on load
+
+
 def test_critic_loss_falls(env):
     dataset = make_dataset(n_episodes=2, length=64)
     model = tiny(env, dataset, learning_rate=3e-3, policy_kwargs=dict(n_atoms=1))

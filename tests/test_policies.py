@@ -48,6 +48,7 @@ def test_multi_input_policy_trains_on_dict_observations():
     model = CRR("MultiInputPolicy", DictEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0).learn(10)
     action, _ = model.predict(DictEnv.observation_space.sample())
     assert action.shape == (2,)
+    assert model.normalize_observations is False  # the default normalises flat vectors only
 
 
 def test_cnn_policy_trains_on_images():
@@ -60,6 +61,7 @@ def test_cnn_policy_trains_on_images():
     dataset = OfflineDataset(images, actions, rng.uniform(size=n_episodes * length), np.zeros_like(ends), ends)
     model = CRR("CnnPolicy", ImageEnv(), dataset=dataset, batch_size=8, policy_kwargs=dict(net_arch=[16]), seed=0)
     assert model.replay_buffer.observations.dtype == th.uint8  # images stay bytes in the buffer
+    assert model.normalize_observations is False  # images keep their own scaling (normalize_images)
     model.learn(3)
     assert model.predict(ImageEnv.observation_space.sample())[0].shape == (1,)
 
