@@ -73,6 +73,7 @@ def _build_model(args: argparse.Namespace) -> Any:
         batch_size=args.batch_size,
         learning_rate=args.learning_rate,
         on_nonfinite=args.on_nonfinite,
+        **(dict(normalize_observations=False) if args.raw_observations else {}),
         **({} if args.acting_mode is None else dict(acting_mode=args.acting_mode)),
         seed=args.seed,
         device=args.device,
@@ -268,6 +269,11 @@ def _add_train(commands: Any) -> None:
         "--acting-mode", default=None, choices=list(ACTING_MODES), help="how the trained policy acts (default: CRR's)"
     )
     train.add_argument("--on-nonfinite", default="raise", choices=["raise", "skip"], help="a non-finite minibatch")
+    train.add_argument(
+        "--raw-observations",
+        action="store_true",
+        help="train on raw observations, as the paper (default: vector observations standardised by the dataset's statistics)",
+    )
     train.add_argument("--eval-episodes", type=int, default=TRAIN_DEFAULTS["eval_episodes"])
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--save", default=None, help="save the model to this path")

@@ -77,8 +77,11 @@ def test_train_takes_the_env_from_the_datasets_metadata(files, capsys, tmp_path)
     status, out, _ = run(["train", "--dataset", files / "pendulum.npz", *FAST, "--save", tmp_path / "m"], capsys)
     assert status == 0 and "evaluation return" in out
     assert CRR.load(tmp_path / "m.zip").env_id == "Pendulum-v1"
+    assert CRR.load(tmp_path / "m.zip").normalize_observations is True  # CRR's default for vector observations
     status, out, _ = run(["evaluate", tmp_path / "m.zip", "--episodes", "1"], capsys)  # the env recorded in the model
     assert status == 0 and out.startswith("Pendulum-v1: return")
+    argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--raw-observations", "--save", tmp_path / "raw"]
+    assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "raw.zip").normalize_observations is False
 
 
 def test_train_with_a_recurrent_policy_saves_a_recurrent_model_that_evaluates(files, capsys, tmp_path):
