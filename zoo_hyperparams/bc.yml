@@ -1,6 +1,7 @@
 # BC (CRR with filter: bc: every logged action has weight 1) on the tasks of the paper's table 5, in rl-zoo's format.
 #   python -m sb3_crr.zoo train --algo bc --env dm_control/cartpole-swingup-v0 -conf zoo_hyperparams/bc.yml
-# Same networks, optimiser, batch and datasets as crr.yml; BC acts without CWP. n_timesteps counts gradient steps.
+# Same networks, optimiser, batch, raw observations and datasets as crr.yml; BC acts without CWP. n_timesteps counts
+# gradient steps.
 
 default:
   policy: MlpPolicy
@@ -8,6 +9,7 @@ default:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
@@ -20,6 +22,7 @@ dm_control/cartpole-swingup-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -34,6 +37,7 @@ dm_control/finger-turn_hard-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -48,6 +52,7 @@ dm_control/walker-stand-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -62,6 +67,7 @@ dm_control/walker-walk-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -76,6 +82,7 @@ dm_control/cheetah-run-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -90,6 +97,7 @@ dm_control/fish-swim-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -104,6 +112,7 @@ dm_control/manipulator-insert_ball-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -118,6 +127,7 @@ dm_control/manipulator-insert_peg-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -132,6 +142,7 @@ dm_control/humanoid-run-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation

@@ -8,7 +8,7 @@
 # Paper settings (appendix A.4.2 and DeepMind's reference code): Adam 1e-4 for actor and critic, batch 1024,
 # m = 4 action samples, beta = 1, targets copied every 100 steps, gradient norm clipped at 40,
 # 21 atoms on [0, 100] (policy_kwargs n_atoms / v_min / v_max), the LayerNorm residual networks
-# (net_arch: "paper") and a 5-component Gaussian mixture policy.
+# (net_arch: "paper"), a 5-component Gaussian mixture policy and raw observations (normalize_observations: false).
 # n_timesteps counts gradient steps (CRR never steps the env); the paper does not state its number of
 # learner steps (it evaluates a snapshot every 50,000): 1e6 is our budget. Pass --eval-freq 50000.
 # dataset: a .npz / .hdf5 / .pkl path, a Minari dataset directory or id, or the id of a dataset embedded
@@ -24,6 +24,7 @@ default:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -40,6 +41,7 @@ dm_control/cartpole-swingup-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -58,6 +60,7 @@ dm_control/finger-turn_hard-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -76,6 +79,7 @@ dm_control/walker-stand-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -94,6 +98,7 @@ dm_control/walker-walk-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -112,6 +117,7 @@ dm_control/cheetah-run-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -130,6 +136,7 @@ dm_control/fish-swim-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -148,6 +155,7 @@ dm_control/manipulator-insert_ball-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -166,6 +174,7 @@ dm_control/manipulator-insert_peg-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -184,6 +193,7 @@ dm_control/humanoid-run-v0:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -207,6 +217,7 @@ FetchPush-v4:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -225,6 +236,7 @@ AdroitHandDoor-v1:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -245,6 +257,7 @@ PointMaze_UMazeDense-v3:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -263,6 +276,7 @@ FrankaKitchen-v1:
   learning_rate: !!float 1e-4
   batch_size: 1024
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -289,6 +303,7 @@ dm_control/CmuHumanoidRunGaps-v0:
   batch_size: 128
   sequence_length: 40
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -308,6 +323,7 @@ dm_control/CmuHumanoidRunWalls-v0:
   batch_size: 128
   sequence_length: 40
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -327,6 +343,7 @@ dm_control/RodentRunGaps-v0:
   batch_size: 128
   sequence_length: 40
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -346,6 +363,7 @@ dm_control/RodentEscapeBowl-v0:
   batch_size: 128
   sequence_length: 40
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -365,6 +383,7 @@ dm_control/RodentMazeForage-v0:
   batch_size: 128
   sequence_length: 40
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
@@ -384,6 +403,7 @@ dm_control/RodentTwoTouch-v0:
   batch_size: 128
   sequence_length: 40
   gamma: 0.99
+  normalize_observations: false
   beta: 1.0
   n_action_samples: 4
   target_update_interval: 100
