@@ -15,7 +15,7 @@ import numpy as np
 
 from sb3_crr.datasets import OfflineDataset
 
-D3RLPY_ALGOS = ("d3rlpy_crr", "d3rlpy_bc", "d3rlpy_bcq")
+D3RLPY_ALGOS = ("d3rlpy_crr", "d3rlpy_crr_standardized", "d3rlpy_bc", "d3rlpy_bcq")
 
 
 def to_mdp_dataset(dataset: OfflineDataset) -> Any:
@@ -55,7 +55,8 @@ def make_algo(
     """
     A d3rlpy algorithm configured like our CRR runs.
 
-    :param name: ``"d3rlpy_crr"``, ``"d3rlpy_bc"`` or ``"d3rlpy_bcq"``
+    :param name: one of ``D3RLPY_ALGOS`` (``"d3rlpy_crr_standardized"``: its CRR with observations standardised by
+        the dataset's statistics, d3rlpy's ``StandardObservationScaler``, as our CRR's default)
     :param batch_size: minibatch size
     :param learning_rate: every optimiser's learning rate (ours: 1e-4 for actor and critic)
     :param gamma: discount
@@ -66,8 +67,10 @@ def make_algo(
     import d3rlpy
 
     encoder = d3rlpy.models.VectorEncoderFactory(hidden_units=list(net_arch))
-    if name == "d3rlpy_crr":
+    if name in ("d3rlpy_crr", "d3rlpy_crr_standardized"):
+        scaler = d3rlpy.preprocessing.StandardObservationScaler() if name == "d3rlpy_crr_standardized" else None
         config: Any = d3rlpy.algos.CRRConfig(
+            observation_scaler=scaler,
             batch_size=batch_size,
             gamma=gamma,
             actor_learning_rate=learning_rate,

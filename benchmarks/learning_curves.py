@@ -6,7 +6,9 @@ snapshot (5k, 10k, 20k, ... gradient steps) within that run.
 - sb3_crr: CRR binary max, CRR exp and BC (``filter="bc"``), each with CRR's defaults otherwise, evaluated in every
   acting mode of ``sb3_crr.acting.ACTING_MODES`` on the same model (the default mode is marked in the table);
 - d3rlpy 2.8: its CRR configured as binary max (hard targets every 100 steps) acting by its ``predict`` (CWP over 4
-  samples of its Gaussian, noise on) and by its noise-off mean tanh(μ); its BC acting by ``predict``.
+  samples of its Gaussian, noise on) and by its noise-off mean tanh(μ); the same CRR with its observations
+  standardised (``d3rlpy_crr_standardized``: its ``StandardObservationScaler``, as our default); its BC acting by
+  ``predict``.
 
 Runs go through the paper-tables machinery (``benchmarks/paper_tables.py``: one CSV row per agent, task, seed,
 snapshot and acting mode; resumable; Ray or sequential)::
@@ -43,6 +45,11 @@ AGENTS: dict[str, tuple[str, dict[str, Any], tuple[str, ...]]] = {
     # BC trains no critic unless its own acting mode needs one: it is scored in the modes that act without a critic
     "bc": ("sb3_crr", dict(filter="bc"), tuple(mode for mode in ACTING_MODES if not needs_critic(mode))),
     "d3rlpy_crr": (
+        "d3rlpy",
+        dict(crr_kwargs=dict(weight_type="binary", advantage_type="max")),
+        (d3rlpy_baselines.PREDICT, "deterministic"),
+    ),
+    "d3rlpy_crr_standardized": (
         "d3rlpy",
         dict(crr_kwargs=dict(weight_type="binary", advantage_type="max")),
         (d3rlpy_baselines.PREDICT, "deterministic"),
@@ -132,9 +139,15 @@ def task_table(table: Curves, task: str, steps: Sequence[int]) -> list[str]:
     return lines
 
 
-def ratio_table(table: Curves, tasks: Sequence[str], steps: Sequence[int], ours: tuple[str, str]) -> list[str]:
-    """Markdown lines: our agent's mean return over d3rlpy CRR's (``predict``) per task and budget, and their mean."""
-    theirs = ("d3rlpy_crr", d3rlpy_baselines.PREDICT)
+def ratio_table(
+    table: Curves,
+    tasks: Sequence[str],
+    steps: Sequence[int],
+    ours: tuple[str, str],
+    theirs: tuple[str, str] = ("d3rlpy_crr", d3rlpy_baselines.PREDICT),
+) -> list[str]:
+    """Markdown lines: our agent's mean return over ``theirs`` (d3rlpy CRR's ``predict``) per task and budget, and
+    their mean."""
     lines = [
         "| task | " + " | ".join(f"{step // 1000}k" for step in steps) + " |",
         "|---|" + "---|" * len(steps),
@@ -219,6 +232,7 @@ def write_plot(table: Curves, tasks: Sequence[str], out: pathlib.Path, dataset_m
         ("bc", DEFAULT_BC_ACTING_MODE),
         ("d3rlpy_crr", d3rlpy_baselines.PREDICT),
         ("d3rlpy_crr", "deterministic"),
+        ("d3rlpy_crr_standardized", d3rlpy_baselines.PREDICT),
         ("d3rlpy_bc", d3rlpy_baselines.PREDICT),
     ]
     columns = min(3, len(tasks))
@@ -275,6 +289,17 @@ def write_report(out: pathlib.Path) -> str:
         "",
         *ratio_table(table, tasks, steps, ours),
         "",
+    ]
+    standardized = ("d3rlpy_crr_standardized", d3rlpy_baselines.PREDICT)
+    if any(key[1:] == standardized for key in table):
+        lines += [
+            "## The same over d3rlpy's CRR with its observations standardised (`StandardObservationScaler`, as our "
+            "default), `predict`",
+            "",
+            *ratio_table(table, tasks, steps, ours, standardized),
+            "",
+        ]
+    lines += [
         f"## Paired differences at {steps[-1] // 1000}k steps (± SE; 'better'/'worse' beyond 2 SE)",
         "",
         *paired_table(

@@ -77,7 +77,7 @@ TASK_RECIPES: dict[str, dict[str, Any]] = {
         policy_kwargs=dict(net_arch=[256, 256], features_extractor_class=PixelEncoder, lstm_hidden_size=128),
     ),
 }
-D3RLPY_PRESETS = ("d3rlpy_crr", "d3rlpy_bc", "d3rlpy_bcq")
+D3RLPY_PRESETS = d3rlpy_baselines.D3RLPY_ALGOS
 # Our baselines (sb3_crr's D4PG, ABM, BCQ): each algorithm's own defaults (the paper's and authors' settings) but
 # for the grid's batch size and its 256x256 networks (every network of the algorithm).
 BASELINE_PRESETS = ("d4pg", "abm", "bcq")
@@ -389,7 +389,7 @@ def _train_crr(spec: RunSpec, dataset: Any, snapshot: Callable, state: _Progress
 
 def _train_d3rlpy(spec: RunSpec, dataset: Any, snapshot: Callable) -> None:
     algo_kwargs = dict(spec.kwargs)  # make_algo's keywords (learning_rate, net_arch, crr_kwargs)
-    if spec.run == "d3rlpy_crr" and "crr_kwargs" not in algo_kwargs:
+    if spec.run.startswith("d3rlpy_crr") and "crr_kwargs" not in algo_kwargs:
         from sb3_crr.presets import preset as get_preset
 
         like = get_preset(D3RLPY_CRR_LIKE)
