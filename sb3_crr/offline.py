@@ -59,8 +59,9 @@ SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 def normalizes_by_default(space: spaces.Space | None) -> bool:
     """
     Whether ``normalize_observations=None`` normalises: for flat vector observations (a Box that is not an image),
-    where it helps CRR on every task we measured (benchmarks/results/ablations/five_tasks/); images keep their own
-    scaling (``normalize_images``) and Dict observations are the user's to normalise.
+    where it raised CRR's returns after 5k steps on all five tasks of benchmarks/results/ablations/five_tasks/ (and
+    after 10k on four); images keep their own scaling (``normalize_images``) and Dict observations are the user's to
+    normalise.
 
     :param space: the observation space (None before it is known: no)
     """
