@@ -59,7 +59,8 @@ SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 def normalizes_by_default(space: spaces.Space | None) -> bool:
     """
     Whether ``normalize_observations=None`` normalises: for flat vector observations (a Box that is not an image),
-    where it raised CRR's returns after 5k steps on all five tasks of benchmarks/results/ablations/five_tasks/ (and
+    where CRR's returns were at or above raw observations' after 5k steps on all five tasks of
+    benchmarks/results/ablations/five_tasks/ (and
     after 10k on four); images keep their own scaling (``normalize_images``) and Dict observations are the user's to
     normalise.
 
