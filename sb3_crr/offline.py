@@ -60,9 +60,8 @@ def normalizes_by_default(space: spaces.Space | None) -> bool:
     """
     Whether ``normalize_observations=None`` normalises: for flat vector observations (a Box that is not an image),
     where CRR's returns were at or above raw observations' after 5k steps on all five tasks of
-    benchmarks/results/ablations/five_tasks/ (and
-    after 10k on four); images keep their own scaling (``normalize_images``) and Dict observations are the user's to
-    normalise.
+    benchmarks/results/ablations/five_tasks/ (and after 10k on four); images keep their own scaling
+    (``normalize_images``) and Dict observations are the user's to normalise.
 
     :param space: the observation space (None before it is known: no)
     """
