@@ -129,7 +129,8 @@ class CRR(OfflineAlgorithm):
     :param cwp_beta: the temperature of CWP's softmax over Q (the paper uses 1, as for the filter's ``beta``)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model);
         None (default): for flat vector observations (a Box that is not an image), not for images or Dict observations
-        (``sb3_crr.offline.normalizes_by_default``). The paper trains on raw observations (``preset("paper")``)
+        (``sb3_crr.offline.normalizes_by_default``), nor for BC (``filter="bc"``). The paper trains on raw
+        observations (``preset("paper")``)
     :param reward_scale: multiply rewards by this before the critic sees them
     :param on_nonfinite: ``"raise"``: a non-finite loss, gradient or statistic stops training with a
         ``DivergenceError``; ``"skip"``: such minibatches leave the networks untouched and are counted
@@ -229,7 +230,9 @@ class CRR(OfflineAlgorithm):
             target_update_interval=target_update_interval,
             tau=tau,
             max_grad_norm=max_grad_norm,
-            normalize_observations=normalize_observations,
+            # BC keeps raw observations unless told: standardising them lowered BC's returns on two of three tasks
+            # measured (benchmarks/results/learning_curves/README.md)
+            normalize_observations=False if normalize_observations is None and filter == "bc" else normalize_observations,
             reward_scale=reward_scale,
             on_nonfinite=on_nonfinite,
             precision=precision,

@@ -59,6 +59,8 @@ def test_flat_observations_are_normalised_by_default_and_raw_on_request(env, dat
     assert raw.normalize_observations is False and not raw.policy.observation_statistics_set()
     raw.save(tmp_path / "raw")
     assert CRR.load(tmp_path / "raw").normalize_observations is False  # a saved setting is kept on load
+    assert tiny(env, dataset, filter="bc").normalize_observations is False  # BC keeps raw observations by default
+    assert tiny(env, dataset, filter="bc", normalize_observations=True).policy.observation_statistics_set()
 
 
 def test_critic_loss_falls(env):
