@@ -73,7 +73,7 @@ def _build_model(args: argparse.Namespace) -> Any:
         batch_size=args.batch_size,
         learning_rate=args.learning_rate,
         on_nonfinite=args.on_nonfinite,
-        **(dict(normalize_observations=False) if args.raw_observations else {}),
+        normalize_observations=False if args.raw_observations else None,  # None: CRR's default
         **({} if args.acting_mode is None else dict(acting_mode=args.acting_mode)),
         seed=args.seed,
         device=args.device,
