@@ -66,7 +66,8 @@ def main() -> None:
         f"--episodes {args.episodes} --threads {args.threads}`",
         f"Budget: {args.steps} gradient steps, batch {MAIN['batch_size']}, learning rate "
         f"{MAIN['learning_rate']}, 256x256 networks, 5 mixture components, 21 atoms on [0, 100]; "
-        f"{args.episodes} evaluation episodes per seed, each agent acting by its default mode (CRR: cwp, BC: deterministic).",
+        f"{args.episodes} evaluation episodes per seed, each agent acting by its default mode (CRR: cwp, BC: deterministic) "
+        "and with its default observations (CRR: standardised by the dataset's statistics, BC: raw).",
         "",
         "| agent | " + " | ".join(f"seed {s}" for s in args.seeds) + " | mean ± std |",
         "|---|" + "---|" * (len(args.seeds) + 1),
