@@ -15,7 +15,9 @@ import numpy as np
 
 from sb3_crr.datasets import OfflineDataset
 
-D3RLPY_ALGOS = ("d3rlpy_crr", "d3rlpy_crr_standardized", "d3rlpy_bc", "d3rlpy_bcq")
+# d3rlpy's CRR on raw observations (its default) and with its StandardObservationScaler (as our CRR's default)
+D3RLPY_CRRS = ("d3rlpy_crr", "d3rlpy_crr_standardized")
+D3RLPY_ALGOS = (*D3RLPY_CRRS, "d3rlpy_bc", "d3rlpy_bcq")
 
 
 def to_mdp_dataset(dataset: OfflineDataset) -> Any:
@@ -67,7 +69,7 @@ def make_algo(
     import d3rlpy
 
     encoder = d3rlpy.models.VectorEncoderFactory(hidden_units=list(net_arch))
-    if name in ("d3rlpy_crr", "d3rlpy_crr_standardized"):
+    if name in D3RLPY_CRRS:
         scaler = d3rlpy.preprocessing.StandardObservationScaler() if name == "d3rlpy_crr_standardized" else None
         config: Any = d3rlpy.algos.CRRConfig(
             observation_scaler=scaler,

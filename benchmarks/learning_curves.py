@@ -44,16 +44,15 @@ AGENTS: dict[str, tuple[str, dict[str, Any], tuple[str, ...]]] = {
     "crr_exp": ("sb3_crr", dict(filter="exp", advantage="mean"), tuple(ACTING_MODES)),
     # BC trains no critic unless its own acting mode needs one: it is scored in the modes that act without a critic
     "bc": ("sb3_crr", dict(filter="bc"), tuple(mode for mode in ACTING_MODES if not needs_critic(mode))),
-    "d3rlpy_crr": (
-        "d3rlpy",
-        dict(crr_kwargs=dict(weight_type="binary", advantage_type="max")),
-        (d3rlpy_baselines.PREDICT, "deterministic"),
-    ),
-    "d3rlpy_crr_standardized": (
-        "d3rlpy",
-        dict(crr_kwargs=dict(weight_type="binary", advantage_type="max")),
-        (d3rlpy_baselines.PREDICT, "deterministic"),
-    ),
+    # d3rlpy's CRR as binary max (d3rlpy_baselines.D3RLPY_CRRS: raw and standardised observations)
+    **{
+        name: (
+            "d3rlpy",
+            dict(crr_kwargs=dict(weight_type="binary", advantage_type="max")),
+            (d3rlpy_baselines.PREDICT, "deterministic"),
+        )
+        for name in d3rlpy_baselines.D3RLPY_CRRS
+    },
     "d3rlpy_bc": ("d3rlpy", {}, (d3rlpy_baselines.PREDICT,)),
 }
 

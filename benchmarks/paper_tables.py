@@ -389,7 +389,7 @@ def _train_crr(spec: RunSpec, dataset: Any, snapshot: Callable, state: _Progress
 
 def _train_d3rlpy(spec: RunSpec, dataset: Any, snapshot: Callable) -> None:
     algo_kwargs = dict(spec.kwargs)  # make_algo's keywords (learning_rate, net_arch, crr_kwargs)
-    if spec.run.startswith("d3rlpy_crr") and "crr_kwargs" not in algo_kwargs:
+    if spec.run in d3rlpy_baselines.D3RLPY_CRRS and "crr_kwargs" not in algo_kwargs:
         from sb3_crr.presets import preset as get_preset
 
         like = get_preset(D3RLPY_CRR_LIKE)
