@@ -130,7 +130,15 @@ def test_d3rlpy_standardized_crr_scales_observations_by_the_dataset(pendulum_dat
     dataset = load_dataset(pendulum_dataset)
     algo = d3rlpy_baselines.make_algo("d3rlpy_crr_standardized", batch_size=8, net_arch=(8,))
     assert d3rlpy_baselines.make_algo("d3rlpy_crr", batch_size=8, net_arch=(8,)).observation_scaler is None
-    algo.fit(d3rlpy_baselines.to_mdp_dataset(dataset), n_steps=2, n_steps_per_epoch=2, show_progress=False, save_interval=10)
+    import d3rlpy
+
+    algo.fit(
+        d3rlpy_baselines.to_mdp_dataset(dataset),
+        n_steps=2,
+        n_steps_per_epoch=2,
+        show_progress=False,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),  # no d3rlpy_logs/ folder in the working directory
+    )
     scaler = algo.observation_scaler  # fitted on the dataset's observations (d3rlpy's own selection of them)
     assert np.allclose(scaler.mean, dataset.observations.mean(axis=0), atol=0.02)
     assert np.allclose(scaler.std, dataset.observations.std(axis=0), atol=0.02)
