@@ -97,7 +97,13 @@ def curves(rows: Sequence[dict[str, Any]]) -> Curves:
     """:return: ``{(task, agent, mode): {step: {seed: mean return}}}``"""
     table: Curves = defaultdict(lambda: defaultdict(dict))
     for row in rows:
-        table[(row["task"], row["preset"], row["mode"])][row["step"]][row["seed"]] = row["mean_return"]
+        cell = table[(row["task"], row["preset"], row["mode"])][row["step"]]
+        if row["seed"] in cell and cell[row["seed"]] != row["mean_return"]:
+            raise ValueError(
+                f"two different returns for {row['preset']} `{row['mode']}` on {row['task']}, seed {row['seed']}, "
+                f"step {row['step']}: {cell[row['seed']]} and {row['mean_return']}; keep one run per seed in results.csv"
+            )
+        cell[row["seed"]] = row["mean_return"]
     return table
 
 
@@ -130,7 +136,8 @@ def task_table(table: Curves, task: str, steps: Sequence[int]) -> list[str]:
     for agent in report._ordered({a for t, a, _ in table if t == task}, list(AGENTS)):
         for mode in [m for m in (*ACTING_MODES, d3rlpy_baselines.PREDICT) if (task, agent, m) in table]:
             by_step = table[(task, agent, mode)]
-            n_seeds = max(len(v) for v in by_step.values())
+            counts = [len(by_step[s]) for s in steps if s in by_step]
+            n_seeds = str(counts[0]) if len(set(counts)) == 1 else " / ".join(map(str, counts))  # per budget if unequal
             mark = " (default)" if _is_default(agent, mode) else ""
             lines.append(
                 f"| {agent} | `{mode}`{mark} | {n_seeds} | " + " | ".join(_cell(by_step.get(s)) for s in steps) + " |"
@@ -298,23 +305,21 @@ def write_report(out: pathlib.Path) -> str:
             *ratio_table(table, tasks, steps, ours, standardized),
             "",
         ]
-    lines += [
-        f"## Paired differences at {steps[-1] // 1000}k steps (± SE; 'better'/'worse' beyond 2 SE)",
-        "",
-        *paired_table(
-            table,
-            tasks,
-            steps[-1],
-            [
-                (ours, ("bc", DEFAULT_BC_ACTING_MODE)),
-                (ours, ("d3rlpy_bc", d3rlpy_baselines.PREDICT)),
-                (("crr_binary_max", "cwp"), ("crr_binary_max", "deterministic")),
-                (("crr_binary_max", "cwp_stochastic"), ("crr_binary_max", "stochastic")),
-                (("crr_binary_max", "stochastic"), ("crr_binary_max", "deterministic")),
-            ],
-        ),
-        "",
+    pairs: list[Pair] = [
+        (ours, ("d3rlpy_crr", d3rlpy_baselines.PREDICT)),
+        (ours, ("bc", DEFAULT_BC_ACTING_MODE)),
+        (ours, ("d3rlpy_bc", d3rlpy_baselines.PREDICT)),
+        (("crr_binary_max", "cwp"), ("crr_binary_max", "deterministic")),
+        (("crr_binary_max", "cwp_stochastic"), ("crr_binary_max", "stochastic")),
+        (("crr_binary_max", "stochastic"), ("crr_binary_max", "deterministic")),
     ]
+    for step in steps:
+        lines += [
+            f"## Paired differences at {step // 1000}k steps (± SE; 'better'/'worse' beyond 2 SE)",
+            "",
+            *paired_table(table, tasks, step, pairs),
+            "",
+        ]
     for step in steps:
         lines += [
             f"## CRR binary max in every acting mode at {step // 1000}k steps, paired by seed against `cwp` (the "
