@@ -65,8 +65,31 @@ def agent_kwargs(name: str) -> dict[str, Any]:
     return {**kwargs, "learning_rate": LEARNING_RATE}
 
 
+def agent_modes(name: str, modes: Sequence[str] | None = None) -> tuple[str, ...]:
+    """
+    :param name: an agent of ``AGENTS``
+    :param modes: the acting modes wanted (None: all of the agent's)
+    :return: the acting modes agent ``name`` is scored in: its own, or those of them in ``modes``
+    """
+    own = AGENTS[name][2]
+    if modes is None:
+        return own
+    known = {mode for _, _, agent_modes in AGENTS.values() for mode in agent_modes}
+    unknown = sorted(set(modes) - known)
+    if unknown:
+        raise ValueError(f"unknown acting modes {unknown}; the agents act in {sorted(known)}")
+    chosen = tuple(mode for mode in own if mode in modes)
+    if not chosen:
+        raise ValueError(f"agent {name!r} acts in none of {list(modes)}; its modes are {list(own)}")
+    return chosen
+
+
 def make_runs(
-    agents: Sequence[str], tasks: Sequence[tuple[str, str, str]], seeds: Sequence[int], protocol: paper_tables.Protocol
+    agents: Sequence[str],
+    tasks: Sequence[tuple[str, str, str]],
+    seeds: Sequence[int],
+    protocol: paper_tables.Protocol,
+    modes: Sequence[str] | None = None,
 ) -> list[paper_tables.RunSpec]:
     """
     One run per (agent, task, seed), tasks then seeds first, so that every agent of a task fills in together.
@@ -75,15 +98,18 @@ def make_runs(
     :param tasks: ``(name, env id, dataset)`` triples (``paper_tables.parse_task``)
     :param seeds: seeds
     :param protocol: budgets
+    :param modes: score each agent only in those of its acting modes (None: all; evaluation is most of a run's time
+        when the episodes are many)
     """
     unknown = set(agents) - set(AGENTS)
     if unknown:
         raise KeyError(f"unknown agents {sorted(unknown)}; agents: {list(AGENTS)}")
+    scored = {name: agent_modes(name, modes) for name in agents}
     runs = []
     for task, env_id, dataset in tasks:
         for seed in seeds:
             for name in agents:
-                outputs = tuple((name, mode) for mode in AGENTS[name][2])
+                outputs = tuple((name, mode) for mode in scored[name])
                 kwargs = tuple(sorted(agent_kwargs(name).items()))
                 runs.append(paper_tables.RunSpec(name, task, env_id, dataset, seed, outputs, kwargs, protocol))
     return runs
@@ -348,6 +374,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--tasks", nargs="+", default=list(paper_tables.TASKS))
     run.add_argument("--agents", nargs="+", default=list(AGENTS))
     run.add_argument("--scored-at", nargs="+", type=int, default=[5_000, 10_000, 20_000, 50_000], help="steps evaluated")
+    run.add_argument("--modes", nargs="+", default=None, help="score each agent only in those of its acting modes")
     paper_tables.add_grid_options(run, steps=20_000, out=DEFAULT_OUT)
     rep = sub.add_parser("report", help="write table.md and the plot from results.csv")
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
@@ -358,7 +385,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol = paper_tables.Protocol(
             args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, tuple(args.scored_at), args.save_models
         )
-        runs = make_runs(args.agents, [paper_tables.parse_task(task) for task in args.tasks], args.seeds, protocol)
+        tasks = [paper_tables.parse_task(task) for task in args.tasks]
+        runs = make_runs(args.agents, tasks, args.seeds, protocol, args.modes)
         outcomes = paper_tables.run_grid(runs, args.out / "results.csv", args.backend, num_cpus=args.num_cpus)
         if any(outcome["error"] for outcome in outcomes):
             return 1

@@ -74,6 +74,13 @@ def test_learning_curve_ratios_and_pairs(tmp_path):
         )[0].outputs
     ]
     assert DEFAULT_BC_ACTING_MODE in bc_modes and not any(needs_critic(mode) for mode in bc_modes)
+    # --modes narrows what each agent is scored in; a mode no agent has, or an agent left with none, is an error
+    assert learning_curves.agent_modes("d3rlpy_crr", ["cwp", "predict"]) == ("predict",)
+    assert learning_curves.agent_modes("crr_binary_max", ["cwp", "predict"]) == ("cwp",)
+    with pytest.raises(ValueError, match="unknown acting modes \\['cwpp'\\]"):
+        learning_curves.agent_modes("crr_binary_max", ["cwpp"])
+    with pytest.raises(ValueError, match="agent 'bc' acts in none of \\['cwp'\\]"):
+        learning_curves.agent_modes("bc", ["cwp"])
 
 
 @pytest.fixture(scope="module")
