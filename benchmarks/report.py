@@ -300,7 +300,8 @@ def budgets(rows: Sequence[dict[str, Any]]) -> str:
         seen[(row["total_steps"], row["snapshot_interval"], row["n_episodes"], row["batch_size"])].add(row["task"])
     return "\n".join(
         f"- {', '.join(_ordered(seen[key], TASK_ORDER))}: {key[0]} gradient steps per run, a snapshot every {key[1]} "
-        f"steps ({key[0] // key[1]} snapshots), {key[2]} evaluation episodes per snapshot, batch {key[3]}"
+        f"steps ({key[0] // key[1]} snapshot{'s' * (key[0] // key[1] != 1)}), {key[2]} evaluation episodes per snapshot, "
+        f"batch {key[3]}"
         for key in sorted(seen)
     )
 
