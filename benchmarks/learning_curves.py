@@ -74,7 +74,7 @@ def agent_modes(name: str, modes: Sequence[str] | None = None) -> tuple[str, ...
     own = AGENTS[name][2]
     if modes is None:
         return own
-    known = {mode for _, _, agent_modes in AGENTS.values() for mode in agent_modes}
+    known = {mode for _, _, scored_in in AGENTS.values() for mode in scored_in}
     unknown = sorted(set(modes) - known)
     if unknown:
         raise ValueError(f"unknown acting modes {unknown}; the agents act in {sorted(known)}")
