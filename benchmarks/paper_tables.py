@@ -77,7 +77,6 @@ TASK_RECIPES: dict[str, dict[str, Any]] = {
         policy_kwargs=dict(net_arch=[256, 256], features_extractor_class=PixelEncoder, lstm_hidden_size=128),
     ),
 }
-D3RLPY_PRESETS = d3rlpy_baselines.D3RLPY_ALGOS
 # Our baselines (sb3_crr's D4PG, ABM, BCQ): each algorithm's own defaults (the paper's and authors' settings) but
 # for the grid's batch size and its 256x256 networks (every network of the algorithm).
 BASELINE_PRESETS = ("d4pg", "abm", "bcq")
@@ -159,14 +158,14 @@ def group_presets(presets: Sequence[str]) -> list[tuple[str, tuple[tuple[str, st
     """
     Group presets that differ only by CWP into one run each.
 
-    :param presets: preset names (``sb3_crr.presets.PRESETS`` and ``D3RLPY_PRESETS``)
+    :param presets: preset names (``sb3_crr.presets.PRESETS`` and ``d3rlpy_baselines.D3RLPY_ALGOS``)
     :return: ``(run name, ((preset, mode), ...), CRR keywords without acting_mode)`` per run, in the order first seen
     """
     from sb3_crr.presets import preset as get_preset
 
     groups: dict[Any, tuple[str, list[tuple[str, str]], dict[str, Any]]] = {}
     for name in presets:
-        if name in D3RLPY_PRESETS:
+        if name in d3rlpy_baselines.D3RLPY_ALGOS:
             groups[("d3rlpy", name)] = (name, [(name, d3rlpy_baselines.PREDICT)], {})
             continue
         if name in BASELINE_PRESETS:
@@ -289,7 +288,7 @@ def _run(
     returns = dataset.episode_returns
     env_kwargs = dataset.metadata.get("env_kwargs") or {}  # the env the data were logged on (image size, time limit)
     eval_env = make_eval_env(spec.env_id, n_envs=protocol.n_eval_envs, seed=10_000 + spec.seed, env_kwargs=env_kwargs)
-    state = _Progress.resume(folder) if folder is not None and spec.run not in D3RLPY_PRESETS else _Progress()
+    state = _Progress.resume(folder) if folder is not None and spec.run not in d3rlpy_baselines.D3RLPY_ALGOS else _Progress()
     weights = _WeightFraction(state.weights)
 
     def snapshot(step: int, model: Any) -> None:
@@ -305,7 +304,7 @@ def _run(
         for row in state.snapshots[-len(spec.outputs) :]:
             row += [round(wall, 2), round(wall - state.eval_seconds, 2)]
 
-    if spec.run in D3RLPY_PRESETS:
+    if spec.run in d3rlpy_baselines.D3RLPY_ALGOS:
         _train_d3rlpy(spec, dataset, snapshot)
     else:
         _train_crr(spec, dataset, snapshot, state, weights, folder, on_snapshot)
