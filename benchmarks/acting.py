@@ -7,8 +7,14 @@ The models come from a benchmark run with ``--save-models DIR`` (``benchmarks/ab
 
     python -m benchmarks.acting run --models /tmp/models --betas 1 0.1 0.01 --n-episodes 10
     python -m benchmarks.acting report
+    python -m benchmarks.acting selectivity --models /tmp/models --betas 1 0.3 0.1 0.01
 
 One CSV row per (model, acting rule); rerunning skips the rows already there.
+
+``selectivity`` asks how much CWP's softmax(Q/β) prefers one of its m noise-off candidates at each temperature, on
+states of the model's dataset, without running an episode: the mean probability of the likeliest candidate (1/m: a
+uniform choice, 1: a greedy one), the mean entropy of the choice (log m: uniform) and the mean spread of Q over the
+candidates (max − min). Written to ``selectivity.csv`` and ``selectivity.md``.
 """
 
 from __future__ import annotations
@@ -26,11 +32,16 @@ import numpy as np
 
 from benchmarks import paper_tables, stats
 from sb3_crr.acting import ACTING_MODES
+from sb3_crr.losses import cwp_probabilities
 
 HERE = pathlib.Path(__file__).resolve().parent
 
 DEFAULT_OUT = HERE / "results" / "acting"
 COLUMNS = ["run", "task", "seed", "mode", "cwp_beta", "mean_return", "std_return", "n_episodes"]
+SELECTIVITY_COLUMNS = [
+    *("run", "task", "seed", "cwp_beta"),
+    *("max_probability", "entropy", "uniform_entropy", "q_spread", "q_mean"),
+]
 _NAME = re.compile(r"^(?P<run>.+)-(?P<task>[^-]+-[^-]+)-seed(?P<seed>\d+)\.zip$")
 
 
@@ -79,6 +90,88 @@ def score_model(
         result = evaluate(model, make_eval_env(env_id, n_envs=5, seed=10_000 + seed), n_episodes, mode)
         rows.append(dict(zip(COLUMNS, [*key, result.mean, result.std, len(result.returns)])))
     return rows
+
+
+def cwp_selectivity(model: Any, observations: np.ndarray, betas: Sequence[float], seed: int = 0) -> list[dict[str, float]]:
+    """
+    How sharply CWP (mode ``"cwp"``) chooses among its candidates at states ``observations``, per temperature.
+
+    :param model: a trained CRR with a Gaussian-mixture policy and flat vector observations
+    :param observations: ``(B, obs_dim)`` states to act at
+    :param betas: CWP temperatures
+    :param seed: seed of the candidates' component draws
+    :return: one dict per temperature: ``cwp_beta``, the mean probability of the likeliest candidate, the mean
+        entropy of the choice and the uniform choice's (log m), the mean spread (max − min) and mean of Q over the
+        candidates
+    """
+    import torch as th
+
+    policy = model.policy
+    obs = th.as_tensor(np.asarray(observations, dtype=np.float32), device=model.device)
+    th.manual_seed(seed)
+    with th.no_grad():
+        candidates = policy.clip_actions(policy.actor(obs).sample(policy.n_action_samples, noise=False))  # (m, B, A)
+        q = policy.critic.q_value(obs, candidates)  # (m, B)
+    spread, mean = float((q.max(dim=0).values - q.min(dim=0).values).mean()), float(q.mean())
+    rows = []
+    for beta in betas:
+        probabilities = cwp_probabilities(q, beta)  # (B, m)
+        entropy = -(probabilities * probabilities.clamp_min(1e-12).log()).sum(dim=-1)
+        rows.append(
+            dict(
+                cwp_beta=float(beta),
+                max_probability=float(probabilities.max(dim=-1).values.mean()),
+                entropy=float(entropy.mean()),
+                uniform_entropy=float(np.log(q.shape[0])),
+                q_spread=spread,
+                q_mean=mean,
+            )
+        )
+    return rows
+
+
+def selectivity_of_models(models: Sequence[pathlib.Path], betas: Sequence[float], n_states: int = 2000) -> list[dict]:
+    """:func:`cwp_selectivity` of saved models at ``n_states`` states of their task's dataset (the same states for
+    every model of a task); :return: ``SELECTIVITY_COLUMNS`` rows."""
+    from sb3_crr import CRR
+    from sb3_crr.datasets import load_dataset
+
+    rows, states = [], {}
+    for path in models:
+        run, task, seed = parse_model_name(path)
+        if task not in states:
+            observations = np.asarray(load_dataset(paper_tables.TASKS[task][1]).observations)  # flat vectors
+            index = np.random.default_rng(0).choice(len(observations), size=min(n_states, len(observations)), replace=False)
+            states[task] = observations[np.sort(index)]
+        model = CRR.load(path, device="cpu")
+        rows += [dict(run=run, task=task, seed=seed, **row) for row in cwp_selectivity(model, states[task], betas)]
+    return rows
+
+
+def format_selectivity(rows: Sequence[dict[str, Any]]) -> str:
+    """Markdown: per task and temperature, each measure's mean ± SE over the models."""
+    lines = [
+        "# How much CWP's softmax(Q/β) prefers one of its candidates",
+        "",
+        "Per task: the mean over models (± SE) of each measure, at 2,000 states of the task's dataset; the candidates "
+        "are the m noise-off samples of mode `cwp` (m = `n_action_samples`). A probability of 1/m and an entropy of "
+        f"log m mean a uniform choice. Generated by `python -m benchmarks.acting selectivity` ({len(rows)} rows).",
+        "",
+        "| task | models | cwp_beta | likeliest candidate's probability | entropy (uniform) | Q spread over candidates | Q |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    cell = stats.format_mean_se
+
+    groups: dict[tuple[str, float], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["task"], float(row["cwp_beta"]))].append(row)
+    for (task, beta), group in sorted(groups.items(), key=lambda item: (item[0][0], -item[0][1])):
+        values = {key: [float(row[key]) for row in group] for key in SELECTIVITY_COLUMNS[4:]}
+        lines.append(
+            f"| {task} | {len(group)} | {beta:g} | {cell(values['max_probability'], 3)} | {cell(values['entropy'], 3)} "
+            f"({float(group[0]['uniform_entropy']):.3f}) | {cell(values['q_spread'], 3)} | {cell(values['q_mean'], 1)} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def _read(path: pathlib.Path) -> list[dict[str, Any]]:
@@ -138,7 +231,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
     rep = sub.add_parser("report", help="write table.md from results.csv")
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
+    sel = sub.add_parser("selectivity", help="how sharply CWP chooses among its candidates, at dataset states")
+    sel.add_argument("--models", type=pathlib.Path, required=True, help="folder of <run>-<task>-seed<seed>.zip models")
+    sel.add_argument("--betas", nargs="+", type=float, default=[1.0, 0.3, 0.1, 0.01])
+    sel.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
+    if args.command == "selectivity":
+        rows = selectivity_of_models(sorted(args.models.glob("*.zip")), args.betas)
+        args.out.mkdir(parents=True, exist_ok=True)
+        with (args.out / "selectivity.csv").open("w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=SELECTIVITY_COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+        text = format_selectivity(rows)
+        (args.out / "selectivity.md").write_text(text)
+        print(text)
+        return 0
     if args.command == "run":
         csv_path = args.out / "results.csv"
         args.out.mkdir(parents=True, exist_ok=True)
