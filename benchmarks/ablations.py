@@ -2,7 +2,10 @@
 Controlled ablations of CRR's design choices: from one base configuration (binary max, batch 256, learning rate
 3e-4, 256x256 networks, 5 mixture components, 21 atoms on [0, 100], hard targets every 100 steps, 4 advantage
 samples), one factor is changed at a time; every trained model is scored in every acting mode of
-``sb3_crr.acting.ACTING_MODES`` (acting changes no training, so the modes are paired by seed), at each snapshot.
+``sb3_crr.acting.ACTING_MODES`` (or those of ``--modes``; acting changes no training, so the modes are paired by
+seed), at each snapshot. Factors compose: ``normalize_observations+soft_targets`` is soft targets on top of
+normalised observations, and its effect is measured against ``normalize_observations`` (CRR's default
+configuration differs from the base by its observation normalisation).
 
 Runs go through the paper-tables machinery (``benchmarks/paper_tables.py``: one CSV row per factor, task, seed,
 snapshot and acting mode; resumable; Ray or sequential)::
@@ -26,7 +29,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from benchmarks import paper_tables, report, stats
-from sb3_crr.acting import ACTING_MODES
+from sb3_crr.acting import ACTING_MODES, check_acting_mode
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -72,28 +75,65 @@ FACTORS: dict[str, dict[str, Any]] = {
 }
 
 
+def factor_parts(name: str) -> list[str]:
+    """
+    :param name: a factor of ``FACTORS``, or several joined by ``+`` (``"normalize_observations+soft_targets"``:
+        the changes of each, in order)
+    :return: the factors ``name`` is made of; raises ``KeyError`` naming an unknown one
+    """
+    parts = name.split("+")
+    unknown = [part for part in parts if part not in FACTORS]
+    if unknown:
+        raise KeyError(f"unknown factor {unknown[0]!r} in {name!r}; factors: {list(FACTORS)} (several joined by '+')")
+    return parts
+
+
+def reference_factor(name: str) -> str:
+    """:return: what factor ``name``'s effect is measured against: ``a+b`` against ``a``, a single factor against base"""
+    parts = factor_parts(name)
+    return "+".join(parts[:-1]) if len(parts) > 1 else "base"
+
+
+def factor_changes(name: str) -> dict[str, Any]:
+    """:return: what factor ``name`` (one, or several joined by ``+``) changes in ``BASE``"""
+    changes: dict[str, Any] = {}
+    for part in factor_parts(name):
+        change = FACTORS[part]
+        policy_kwargs = {**changes.get("policy_kwargs", {}), **change.get("policy_kwargs", {})}
+        changes.update({key: value for key, value in change.items() if key != "policy_kwargs"})
+        if policy_kwargs:
+            changes["policy_kwargs"] = policy_kwargs
+    return changes
+
+
 def factor_kwargs(name: str) -> dict[str, Any]:
-    """:return: the CRR keywords of factor ``name``: ``BASE`` with the factor's changes."""
-    if name not in FACTORS:
-        raise KeyError(f"unknown factor {name!r}; factors: {list(FACTORS)}")
-    change = FACTORS[name]
+    """:return: the CRR keywords of factor ``name`` (one, or several joined by ``+``): ``BASE`` with its changes."""
+    change = factor_changes(name)
     kwargs = {**BASE, **{key: value for key, value in change.items() if key != "policy_kwargs"}}
     kwargs["policy_kwargs"] = {**BASE["policy_kwargs"], **change.get("policy_kwargs", {})}
     return kwargs
 
 
 def make_runs(
-    factors: Sequence[str], tasks: Sequence[tuple[str, str, str]], seeds: Sequence[int], protocol: paper_tables.Protocol
+    factors: Sequence[str],
+    tasks: Sequence[tuple[str, str, str]],
+    seeds: Sequence[int],
+    protocol: paper_tables.Protocol,
+    modes: Sequence[str] | None = None,
 ) -> list[paper_tables.RunSpec]:
     """
-    One run per (factor, task, seed), tasks first; each is evaluated in every acting mode.
+    One run per (factor, task, seed), tasks first; each is evaluated in every acting mode (or in ``modes``).
 
-    :param factors: names in ``FACTORS``
+    :param factors: names in ``FACTORS``, or several of them joined by ``+``
     :param tasks: ``(name, env id, dataset)`` triples (``paper_tables.parse_task``)
     :param seeds: seeds
     :param protocol: budgets
+    :param modes: the acting modes each model is scored in (None: all of ``ACTING_MODES``)
     """
-    outputs = {name: tuple((name, mode) for mode in ACTING_MODES) for name in factors}
+    for mode in modes or ():
+        check_acting_mode(mode)
+    scored = [mode for mode in ACTING_MODES if modes is None or mode in modes]
+    outputs = {name: tuple((name, mode) for mode in scored) for name in factors}
     kwargs = {name: tuple(sorted(factor_kwargs(name).items())) for name in factors}
     return [
         paper_tables.RunSpec(name, task, env_id, dataset, seed, outputs[name], kwargs[name], protocol)
@@ -129,11 +169,15 @@ def _mean_se(values: dict[int, float]) -> str:
 
 
 def factor_table(rows: Sequence[dict[str, Any]], task: str, step: int) -> list[str]:
-    """Markdown lines: per factor and acting mode, the return (mean ± SE over seeds) and the paired effect vs base."""
+    """
+    Markdown lines: per factor and acting mode, the return (mean ± SE over seeds) and the effect against the factor's
+    reference (``reference_factor``: ``base``, or ``a`` for ``a+b``), paired by seed.
+    """
     table = _by_seed(rows)
     factors = report._ordered({row["preset"] for row in rows if row["task"] == task}, list(FACTORS))
     lines = [
-        f"### {task}, {step} gradient steps: return (mean ± SE over seeds) and effect against `base` (paired by seed)",
+        f"### {task}, {step} gradient steps: return (mean ± SE over seeds) and effect against `base` (`a+b`: against "
+        "`a`), paired by seed",
         "",
         "| factor | seeds | " + " | ".join(f"`{mode}`" for mode in ACTING_MODES) + " |",
         "|---|---|" + "---|" * len(ACTING_MODES),
@@ -145,9 +189,9 @@ def factor_table(rows: Sequence[dict[str, Any]], task: str, step: int) -> list[s
             if not values:
                 cells.append("—")
                 continue
-            effect = "" if factor == "base" else f" ({_paired(values, table.get((task, step, 'base', mode), {}))})"
-            cells.append(_mean_se(values) + effect)
-        n_seeds = len(table.get((task, step, factor, "deterministic"), {}))
+            reference = table.get((task, step, reference_factor(factor), mode), {}) if factor != "base" else None
+            cells.append(_mean_se(values) + ("" if reference is None else f" ({_paired(values, reference)})"))
+        n_seeds = max(len(table.get((task, step, factor, mode), {})) for mode in ACTING_MODES)
         lines.append(f"| {factor} | {n_seeds} | " + " | ".join(cells) + " |")
     return lines
 
@@ -175,14 +219,14 @@ def write_report(out: pathlib.Path) -> str:
     rows = report.load(out / "results.csv")
     tasks = report._ordered({row["task"] for row in rows}, report.TASK_ORDER)
     lines = [
-        "# Ablations: one factor at a time from the base configuration",
+        "# Ablations: one factor at a time from the base configuration (`a+b`: factor `b` on top of `a`)",
         "",
         "Base: " + ", ".join(f"`{key}={value!r}`" for key, value in BASE.items()) + ", batch 256 (CRR's defaults "
         "otherwise). Factors:",
         "",
     ]
     lines += [
-        f"- `{name}`: {FACTORS[name] or 'the base itself'}"
+        f"- `{name}`: {factor_changes(name) or 'the base itself'}"
         for name in report._ordered({row["preset"] for row in rows}, list(FACTORS))
     ]
     lines += ["", "Acting modes: " + "; ".join(f"`{mode}`: {text}" for mode, text in ACTING_MODES.items()) + ".", ""]
@@ -203,7 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the factors not yet in the CSV, then write the report")
     run.add_argument("--tasks", nargs="+", default=["cartpole-swingup", "walker-walk"])
-    run.add_argument("--factors", nargs="+", default=list(FACTORS))
+    run.add_argument("--factors", nargs="+", default=list(FACTORS), help="names of FACTORS, or several joined by '+'")
+    run.add_argument("--modes", nargs="+", default=None, help="score each model only in these acting modes (default: all)")
     paper_tables.add_grid_options(run, steps=10_000, out=DEFAULT_OUT)
     rep = sub.add_parser("report", help="write table.md from results.csv")
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
@@ -214,7 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol = paper_tables.Protocol(
             args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, save_dir=args.save_models
         )
-        runs = make_runs(args.factors, [paper_tables.parse_task(task) for task in args.tasks], args.seeds, protocol)
+        tasks = [paper_tables.parse_task(task) for task in args.tasks]
+        runs = make_runs(args.factors, tasks, args.seeds, protocol, args.modes)
         outcomes = paper_tables.run_grid(runs, args.out / "results.csv", args.backend, num_cpus=args.num_cpus)
         if any(outcome["error"] for outcome in outcomes):
             return 1

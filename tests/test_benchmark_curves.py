@@ -30,6 +30,17 @@ def test_a_factor_changes_only_its_own_settings():
     assert [mode for _, mode in runs[0].outputs] == list(ACTING_MODES)
     with pytest.raises(KeyError, match="unknown factor"):
         ablations.factor_kwargs("bigger")
+    # factors compose in order, and a composed factor is measured against the factors before its last
+    both = ablations.factor_kwargs("normalize_observations+one_gaussian")
+    assert both["normalize_observations"] is True and both["policy_kwargs"] == one["policy_kwargs"]
+    assert ablations.reference_factor("normalize_observations+one_gaussian") == "normalize_observations"
+    assert ablations.reference_factor("one_gaussian") == "base"
+    with pytest.raises(KeyError, match="unknown factor 'bigger' in 'one_gaussian\\+bigger'"):
+        ablations.factor_kwargs("one_gaussian+bigger")
+    scored = ablations.make_runs(["base"], [("t", "Pendulum-v1", "d.npz")], [0], protocol, modes=["cwp", "deterministic"])
+    assert [mode for _, mode in scored[0].outputs] == ["deterministic", "cwp"]  # in ACTING_MODES' order
+    with pytest.raises(ValueError, match="acting mode must be one of"):
+        ablations.make_runs(["base"], [("t", "Pendulum-v1", "d.npz")], [0], protocol, modes=["cwpp"])
 
 
 def test_ablation_effects_are_paired_by_seed(tmp_path):
@@ -43,6 +54,13 @@ def test_ablation_effects_are_paired_by_seed(tmp_path):
     text = ablations.write_report(tmp_path)
     assert "| one_gaussian | 3 | 310 ± 115 (+10 ± 0) |" in text
     assert "| one_gaussian | +0 ± 0 | +1 ± 0 |" in text  # densest, stochastic minus deterministic on the same models
+    # a composed factor's effect is against the factor it builds on, not against base
+    append_rows(
+        tmp_path / "results.csv",
+        [_row("one_gaussian+soft_targets", "cartpole-swingup", seed, 10, "cwp", 115.0 + 200 * seed) for seed in range(3)],
+    )
+    text = ablations.write_report(tmp_path)
+    assert "| one_gaussian+soft_targets | 3 | — | — | — | 315 ± 115 (+5 ± 0) |" in text
 
 
 def test_learning_curve_ratios_and_pairs(tmp_path):
