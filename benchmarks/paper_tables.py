@@ -280,9 +280,6 @@ def _run(
     from sb3_crr.evaluation import evaluate, make_eval_env
 
     th.set_num_threads(1)
-    if os.getpriority(os.PRIO_PROCESS, 0) > 0:  # Ray starts workers at nice 15: compete evenly with the driver's peers
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, 0, 0)
     protocol = spec.protocol
     dataset = load_dataset(spec.dataset)
     returns = dataset.episode_returns
@@ -508,6 +505,14 @@ class _Recorder:
         )
 
 
+def _at_priority(runner: Callable[..., dict[str, Any]], priority: int, *args: Any) -> dict[str, Any]:
+    """A Ray task: ``runner(*args)`` at the driver's scheduling priority (Ray starts its workers at nice 15)."""
+    if os.getpriority(os.PRIO_PROCESS, 0) != priority:
+        with contextlib.suppress(OSError):  # raising a priority needs the privilege to
+            os.setpriority(os.PRIO_PROCESS, 0, priority)
+    return runner(*args)
+
+
 def _run_on_ray(
     todo: list[RunSpec],
     checkpoints: pathlib.Path,
@@ -533,8 +538,9 @@ def _run_on_ray(
         else:
             ray.init(address=address, log_to_driver=False)
     # run_one never raises, so Ray's retries are for what only a dying worker causes: a kill, an OOM, a lost node
-    remote = ray.remote(num_cpus=1, max_retries=retries)(runner)
-    pending = {remote.remote(spec, checkpoints): spec for spec in todo}
+    remote = ray.remote(num_cpus=1, max_retries=retries)(_at_priority)
+    priority = os.getpriority(os.PRIO_PROCESS, 0)
+    pending = {remote.remote(runner, priority, spec, checkpoints): spec for spec in todo}
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)

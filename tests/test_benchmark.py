@@ -176,6 +176,23 @@ def test_two_run_grid_on_local_ray(pendulum_dataset: pathlib.Path, tmp_path: pat
     assert len(report.load(csv_path)) == len(rows)
 
 
+def _records_its_priority(spec, checkpoints):
+    """A runner that only writes down the scheduling priority it runs at."""
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    (checkpoints / f"{spec.run}.priority").write_text(str(os.getpriority(os.PRIO_PROCESS, 0)))
+    return {"key": spec.key, "label": spec.label, "rows": [], "error": None, "seconds": 0.0}
+
+
+def test_ray_runs_at_the_drivers_priority(pendulum_dataset: pathlib.Path, tmp_path: pathlib.Path, ray_session) -> None:
+    # Ray starts its workers at nice 15; a run competes as the driver does (a driver started with nice keeps it)
+    import ray.cloudpickle
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    grid = _tiny_grid(pendulum_dataset, ["bc"])
+    paper_tables.run_grid(grid, tmp_path / "results.csv", backend="ray", log=lambda line: None, runner=_records_its_priority)
+    assert (tmp_path / "checkpoints" / "bc.priority").read_text() == str(os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def test_our_baselines_are_columns_of_the_grid(pendulum_dataset: pathlib.Path, tmp_path: pathlib.Path) -> None:
     grid = _tiny_grid(pendulum_dataset, ["crr_binary_max", "d4pg", "abm", "bcq"])
     assert [spec.run for spec in grid] == ["crr_binary_max", "d4pg", "abm", "bcq"]
