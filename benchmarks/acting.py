@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import paper_tables, stats
-from sb3_crr.acting import ACTING_MODES
+from sb3_crr.acting import ACTING_MODES, cwp_candidates
 from sb3_crr.losses import cwp_probabilities
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -109,7 +109,7 @@ def cwp_selectivity(model: Any, observations: np.ndarray, betas: Sequence[float]
     obs = th.as_tensor(np.asarray(observations, dtype=np.float32), device=model.device)
     th.manual_seed(seed)
     with th.no_grad():
-        candidates = policy.clip_actions(policy.actor(obs).sample(policy.n_action_samples, noise=False))  # (m, B, A)
+        candidates = cwp_candidates(policy.actor(obs), "cwp", policy.clip_actions, policy.n_action_samples)  # (m, B, A)
         q = policy.critic.q_value(obs, candidates)  # (m, B)
     spread, mean = float((q.max(dim=0).values - q.min(dim=0).values).mean()), float(q.mean())
     rows = []

@@ -69,6 +69,23 @@ def needs_critic(mode: str) -> bool:
     return check_acting_mode(mode) in _CANDIDATES
 
 
+def cwp_candidates(
+    dist: GaussianMixture, mode: str, clip: Callable[[th.Tensor], th.Tensor], n_candidates: int = 4
+) -> th.Tensor:
+    """
+    The actions a CWP mode chooses among.
+
+    :param dist: the policy at a batch of ``B`` states
+    :param mode: a CWP mode (:func:`needs_critic`)
+    :param clip: clips actions to the action bounds
+    :param n_candidates: m, the policy samples of ``"cwp"`` and ``"cwp_stochastic"``
+    :return: ``(m, B, A)`` candidates (``(K, B, A)``, the component means, for ``"cwp_components"``)
+    """
+    if not needs_critic(mode):
+        raise ValueError(f"acting mode {mode!r} has no CWP candidates; CWP modes: {list(_CANDIDATES)}")
+    return clip(_CANDIDATES[mode](dist, n_candidates))
+
+
 def choose_actions(
     dist: GaussianMixture,
     q_value: Callable[[th.Tensor], th.Tensor],
@@ -105,7 +122,7 @@ def choose_actions(
         candidates = clip(dist.component_means())  # (K, B, A)
         score = dist.log_weights().T + q_value(candidates) / beta  # (K, B)
     else:
-        candidates = clip(_CANDIDATES[mode](dist, n_candidates))  # (m, B, A)
+        candidates = cwp_candidates(dist, mode, clip, n_candidates)  # (m, B, A)
         score = q_value(candidates)  # (m, B)
     if greedy:
         choice = score.argmax(dim=0)
