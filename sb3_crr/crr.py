@@ -64,6 +64,8 @@ _CRITIC_STATS = ("critic_loss", "q_mean", "advantage_mean")  # meaningless when 
 
 Samples = ReplayBufferSamples | DictReplayBufferSamples
 _COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+# the policy's acting settings that CRR sets from its own keywords (a policy_kwargs entry of them would be overwritten)
+_ALGORITHM_ACTING_KEYWORDS = ("acting_mode", "cwp_beta", "n_action_samples")
 
 
 class StepNoise(NamedTuple):
@@ -210,6 +212,14 @@ class CRR(OfflineAlgorithm):
             raise ValueError("k_step and n_action_samples must be >= 1")
         if beta <= 0 or cwp_beta <= 0:
             raise ValueError(f"beta and cwp_beta must be > 0, got {beta} and {cwp_beta}")
+        if max_weight <= 0:
+            raise ValueError(f"max_weight must be > 0 (the exp filter's clip of exp(A/beta)), got {max_weight}")
+        clashes = sorted(set(policy_kwargs or {}) & set(_ALGORITHM_ACTING_KEYWORDS))
+        if clashes:
+            raise ValueError(
+                f"policy_kwargs: {clashes} are CRR's own keywords (the policy gets them from the algorithm); pass them "
+                f"as CRR(..., {clashes[0]}=...) instead."
+            )
         if acting_mode is not None:
             check_acting_mode(acting_mode)
         if not isinstance(compile_step, bool) and compile_step not in _COMPILE_MODES:
@@ -259,7 +269,10 @@ class CRR(OfflineAlgorithm):
                 acting_mode = DEFAULT_DISCRETE_ACTING_MODE
             else:
                 acting_mode = DEFAULT_BC_ACTING_MODE if filter == "bc" else DEFAULT_ACTING_MODE
-        self.policy_kwargs.update(acting_mode=acting_mode, cwp_beta=cwp_beta, n_action_samples=n_action_samples)
+        # a copy: the caller's dict stays as given (it may build the next model)
+        acting = dict(acting_mode=acting_mode, cwp_beta=cwp_beta, n_action_samples=n_action_samples)
+        self.policy_kwargs = {**self.policy_kwargs, **acting}
+        self._critic_skipped_steps = 0  # BC steps that left the critic untrained (CWP then refuses to act); saved
         if _init_setup_model:
             self._setup_model()
 
@@ -268,7 +281,6 @@ class CRR(OfflineAlgorithm):
             self.policy_class = _DISCRETE_POLICIES.get(self.policy_class, self.policy_class)
         super()._setup_model()
         self._compiled_losses: Any = None  # torch.compile of _step_losses, built at the first step with compile_step
-        self._critic_skipped_steps = 0  # BC steps that left the critic untrained (CWP then refuses to act)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_compiled_losses"]

@@ -34,7 +34,7 @@ from torch.func import functional_call, stack_module_state, vmap
 from torch.utils._pytree import tree_map
 
 from sb3_crr.batched_linear import batched_linears
-from sb3_crr.offline import CHECK_INTERVAL, OfflineAlgorithm
+from sb3_crr.offline import CHECK_INTERVAL, OfflineAlgorithm, check_log_interval
 from sb3_crr.precision import autocast, fp32_matmul_math, full_precision
 
 Model = TypeVar("Model", bound=OfflineAlgorithm)
@@ -77,6 +77,7 @@ def train_many(
     :param reset_num_timesteps: start each model's count from 0 (else continue)
     :return: the models, trained (the same objects)
     """
+    check_log_interval(log_interval)
     for model in models:
         _check_trainable(model)
     for group in _groups(models):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import numbers
 import os
 import pathlib
 import time
@@ -44,6 +45,7 @@ from sb3_crr.datasets import (
     observation_statistics,
 )
 from sb3_crr.datasets.card import dataset_card
+from sb3_crr.datasets.mapped import file_region
 from sb3_crr.divergence import NONFINITE_ACTIONS, DivergenceError, NonFiniteGuard, describe_values
 from sb3_crr.envs import env_for_dataset, make_env
 from sb3_crr.policies import MultiInputLstmPolicy, MultiInputPolicy
@@ -120,7 +122,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     :param replay_buffer_kwargs: options of the ``OfflineReplayBuffer`` the dataset is sampled through (SB3's
         name): ``relabel`` (an env's ``compute_reward``, e.g. ``env.unwrapped.compute_reward`` of a Fetch or maze
         env: HER's "future" goal relabelling of 1-step transitions) and ``relabel_ratio``. A function cannot be
-        saved: a model trained with relabelling asks for it again when it is loaded with a dataset
+        saved: a model trained with relabelling asks for it again when it is loaded with a dataset (its
+        ``relabel_ratio`` is saved, and kept unless given again)
     :param policy_kwargs: keyword arguments of the policy
     :param tensorboard_log: log folder for TensorBoard
     :param verbose: 0 silent, 1 info, 2 debug
@@ -218,6 +221,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         relabel = self.replay_buffer_kwargs.get("relabel")
         # saved in its place (a function is not): loading with a dataset then asks for the function again
         self.relabelled_with: str | None = None if relabel is None else getattr(relabel, "__qualname__", repr(relabel))
+        # and its ratio (a number, saved): a loaded model asked for the function alone goes on with the same ratio
+        self.relabelled_ratio: float | None = None if relabel is None else self.replay_buffer_kwargs.get("relabel_ratio")
         self.skipped_minibatches = 0
         self._last_checkpoint: str | None = None
         self._last_finite: tuple[int, dict[str, float]] | None = None
@@ -291,6 +296,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
                 "relabel=env.unwrapped.compute_reward, relabel_ratio=0.8)), or set model.replay_buffer_kwargs before "
                 "set_dataset, to go on training as before."
             )
+        if getattr(self, "relabelled_ratio", None) is not None and options.get("relabel") is not None:
+            options = {"relabel_ratio": self.relabelled_ratio, **options}  # the saved ratio, unless given anew
         # the model's stream: a new dataset's minibatches go on where the last ones left it
         self.replay_buffer = OfflineReplayBuffer(
             dataset, device=self.device, gamma=self.gamma, generator=self._generator, **check_buffer_options(options)
@@ -351,7 +358,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self: SelfOfflineAlgorithm,
         total_timesteps: int,
         callback: MaybeCallback = None,
-        log_interval: int = 1000,
+        log_interval: int | None = 1000,
         tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
@@ -361,11 +368,13 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
         :param total_timesteps: gradient steps
         :param callback: SB3 callback(s); ``on_step()`` is called once per gradient step
-        :param log_interval: gradient steps between two dumps of the logger (and two divergence checks)
+        :param log_interval: gradient steps between two dumps of the logger (and two divergence checks); None: never
+            dump (the divergence checks then run every 1000 steps)
         :param tb_log_name: TensorBoard run name (default: the class name)
         :param reset_num_timesteps: start counting from 0 (else continue: a loaded model resumes where it was saved)
         :param progress_bar: show a tqdm/rich progress bar
         """
+        check_log_interval(log_interval)
         if self.replay_buffer is None:
             raise ValueError(
                 f"{type(self).__name__} has no dataset to learn from. Pass one: {type(self).__name__}(..., dataset=...), "
@@ -678,7 +687,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     ) -> SelfOfflineAlgorithm:
         """
         SB3's ``load``; a truncated or corrupt file is a clear ``ValueError``. Pass ``dataset=...`` to go on training:
-        ``learn(n, reset_num_timesteps=False)`` then resumes exactly where the saved run was.
+        ``learn(n, reset_num_timesteps=False)`` then resumes exactly where the saved run was. For that exact resume,
+        loading restores the global random states (torch's, NumPy's, Python's) the model was saved with: seed after
+        loading (``th.manual_seed``) to give stochastic or CWP acting draws of your own.
 
         :param path: the saved model (``.zip``)
         :param env: the env for evaluation (optional)
@@ -686,14 +697,31 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :param custom_objects: see SB3
         :param print_system_info: see SB3
         :param force_reset: see SB3
-        :param kwargs: attributes to set, e.g. ``dataset=...``
+        :param kwargs: attributes to set, e.g. ``dataset=...`` or ``acting_mode=...``
         """
         if not isinstance(path, io.IOBase):
             path = check_model_file(path)
+        # SB3 writes the keywords into the instance's __dict__, which a property (acting_mode) never reads: set those
+        settable = {name: kwargs.pop(name) for name in list(kwargs) if isinstance(getattr(cls, name, None), property)}
+        for name in settable:
+            if getattr(cls, name).fset is None:
+                raise ValueError(f"load: {name} is read-only on {cls.__name__}; it cannot be set when loading.")
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        for name, value in settable.items():
+            setattr(model, name, value)
         if not isinstance(path, io.IOBase):
             model._last_checkpoint = str(path)
         return model
+
+
+def check_log_interval(log_interval: int | None) -> None:
+    """:raise ValueError: for a ``log_interval`` that is neither None nor a whole number of steps >= 1."""
+    if log_interval is None:
+        return
+    if isinstance(log_interval, bool) or not isinstance(log_interval, numbers.Integral) or log_interval < 1:
+        raise ValueError(
+            f"log_interval must be a number of gradient steps >= 1, or None to never dump the logger; got {log_interval!r}"
+        )
 
 
 BUFFER_OPTIONS = ("relabel", "relabel_ratio")
@@ -808,6 +836,15 @@ def _channels_first(dataset: OfflineDataset, observation_space: spaces.Space) ->
 
     def transpose(array: np.ndarray, space: spaces.Space) -> np.ndarray:
         if is_image_space(space, check_channels=True) and array.shape[1:] == (*space.shape[1:], space.shape[0]):
+            if file_region(array) is not None:
+                warnings.warn(
+                    f"the memory-mapped image observations {array.shape} are channel-last: transposing them to "
+                    f"channel-first reads all {array.nbytes / 2**30:.2f} GiB into memory, and training no longer reads "
+                    "them from the file. To keep a large dataset in its file, save it once channel-first: "
+                    "dataclasses.replace(dataset, observations=np.moveaxis(dataset.observations, -1, 1), "
+                    "observation_space=model.observation_space).save(path, compress=False).",
+                    stacklevel=5,
+                )
             return np.ascontiguousarray(np.moveaxis(array, -1, 1))
         return array
 

@@ -117,6 +117,11 @@ def test_acting_mode_is_saved_with_the_model(env, dataset, tmp_path):
     model.save(tmp_path / "model")
     loaded = CRR.load(tmp_path / "model")
     assert loaded.acting_mode == "cwp_stochastic" and loaded.policy.acting_mode == "cwp_stochastic"
+    # load's keywords set it, as they set any attribute
+    loaded = CRR.load(tmp_path / "model", acting_mode="deterministic")
+    assert loaded.acting_mode == "deterministic" and loaded.policy.acting_mode == "deterministic"
+    with pytest.raises(ValueError, match="read-only"):
+        CRR.load(tmp_path / "model", discrete=True)
 
 
 def test_the_default_acting_mode_is_cwp_for_box_actions(env, dataset):

@@ -51,6 +51,13 @@ def test_cwp_on_a_bc_model_that_skipped_its_critic_is_a_clear_error(env, dataset
         model.predict(obs, deterministic=True)
 
 
+def test_a_loaded_bc_model_still_refuses_cwp_with_its_untrained_critic(env, dataset, tmp_path):
+    make(env, dataset).learn(3).save(tmp_path / "bc.zip")
+    loaded = CRR.load(tmp_path / "bc.zip")
+    with pytest.raises(ValueError, match="skipped the critic for 3 gradient steps"):
+        loaded.predict(np.zeros((2, 3), np.float32), mode="cwp")
+
+
 def test_bc_without_critic_logs_no_critic_statistics(env, dataset):
     logged = {}
 

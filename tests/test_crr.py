@@ -168,6 +168,22 @@ def test_bad_keywords_are_rejected(env, dataset):
     for kwargs in (dict(filter="softmax"), dict(advantage="median"), dict(tau=0.0), dict(k_step=0)):
         with pytest.raises(ValueError):
             CRR("MlpPolicy", env, dataset=dataset, **kwargs)
+    with pytest.raises(ValueError, match="max_weight must be > 0"):
+        CRR("MlpPolicy", env, dataset=dataset, filter="exp", max_weight=0.0)
+    model = tiny(env, dataset)
+    for bad in (0, -5, 2.5):
+        with pytest.raises(ValueError, match="log_interval must be a number of gradient steps >= 1, or None"):
+            model.learn(2, log_interval=bad)
+    model.learn(2, log_interval=None)
+
+
+def test_acting_settings_in_policy_kwargs_are_an_error_naming_crrs_keyword_and_the_callers_dict_is_kept(env, dataset):
+    with pytest.raises(ValueError, match=r"\['cwp_beta'\] are CRR's own keywords .* CRR\(\.\.\., cwp_beta=\.\.\.\)"):
+        CRR("MlpPolicy", env, dataset=dataset, policy_kwargs=dict(TINY, cwp_beta=0.1))
+    shared = dict(TINY)
+    first = CRR("MlpPolicy", env, dataset=dataset, batch_size=16, policy_kwargs=shared, cwp_beta=0.5)
+    second = CRR("MlpPolicy", env, dataset=dataset, batch_size=16, policy_kwargs=shared)  # the same dict builds another
+    assert shared == TINY and first.policy.cwp_beta == 0.5 and second.policy.cwp_beta == 1.0
 
 
 def test_rewards_beyond_the_critic_support_warn_with_a_support_that_fits(env, dataset):

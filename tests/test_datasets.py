@@ -180,13 +180,14 @@ def test_an_unloadable_object_is_an_error_naming_the_dataset():
 
 
 # ---------------------------------------------------------------------------------------------- statistics
-def test_observation_statistics_cover_every_row_and_floor_the_std():
+def test_observation_statistics_cover_every_row_and_centre_a_constant_feature_only():
     dataset = make_dataset()
     dataset.observations[:, 1] = 5.0
     mean, std = observation_statistics(dataset)
     np.testing.assert_allclose(mean, dataset.observations.mean(axis=0), rtol=1e-5)
     assert mean.dtype == np.float32 and std.shape == (3,)
-    assert std[1] == pytest.approx(1e-6) and std[0] == pytest.approx(dataset.observations[:, 0].std(), rel=1e-5)
+    # constant in the data: scale 1, so a departure from 5 at evaluation stays its own size (not 1e6 times it)
+    assert std[1] == 1.0 and std[0] == pytest.approx(dataset.observations[:, 0].std(), rel=1e-5)
 
 
 def test_observation_statistics_of_dict_observations_are_per_key():

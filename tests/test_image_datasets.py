@@ -73,3 +73,36 @@ def test_the_buffer_holds_the_loaded_frames_without_a_copy_and_samples_uint8(tmp
     assert buffer.nbytes() < 1.1 * (camera.nelement() + buffer.observations["proprio"].nelement() * 4 + 16 * 8 + 16 * 4)
     batch = buffer.sample(8)
     assert batch.observations["camera"].dtype == th.uint8  # the policy divides by 255 on the device
+
+
+def test_a_mapped_channel_last_image_dataset_warns_it_is_read_into_memory_and_its_channel_first_copy_stays_mapped(tmp_path):
+    import dataclasses
+
+    from gymnasium import spaces
+
+    from sb3_crr import CRR
+
+    rng = np.random.default_rng(0)
+    n_episodes, length = 2, 6
+    terminations, truncations = np.zeros(n_episodes * length, bool), np.zeros(n_episodes * length, bool)
+    truncations[length - 1 :: length] = True
+    frames = rng.integers(0, 255, (n_episodes * (length + 1), 36, 36, 3), dtype=np.uint8)  # H, W, C: how envs render
+    actions = rng.uniform(-1, 1, (n_episodes * length, 1)).astype(np.float32)
+    dataset = OfflineDataset(
+        frames, actions, rng.random(n_episodes * length).astype(np.float32), terminations, truncations,
+        observation_space=spaces.Box(0, 255, (36, 36, 3), np.uint8), action_space=spaces.Box(-1, 1, (1,), np.float32),
+    )  # fmt: skip
+    dataset.save(tmp_path / "hwc.npz", compress=False)
+    kwargs = dict(batch_size=4, seed=0, policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(features_dim=8)))
+    mapped = load_dataset(tmp_path / "hwc.npz", mmap=True)
+    with pytest.warns(UserWarning, match=r"channel-last: transposing them to channel-first reads all .* into memory"):
+        model = CRR("CnnPolicy", None, dataset=mapped, **kwargs)
+    assert model.observation_space.shape == (3, 36, 36)
+    # the fix the warning names: saved once channel-first, the frames stay in the file
+    channel_first = np.moveaxis(mapped.observations, -1, 1)
+    dataclasses.replace(mapped, observations=channel_first, observation_space=model.observation_space).save(
+        tmp_path / "chw.npz", compress=False
+    )
+    again = CRR("CnnPolicy", None, dataset=load_dataset(tmp_path / "chw.npz", mmap=True), **kwargs)
+    assert again.replay_buffer.mapped and type(again.replay_buffer.observations).__name__ == "FileTensor"
+    again.learn(2)

@@ -346,6 +346,9 @@ def test_crr_relabels_goals_through_replay_buffer_kwargs_and_asks_for_the_functi
         CRR.load(tmp_path / "m.zip", dataset=dataset)
     again = CRR.load(tmp_path / "m.zip", dataset=dataset, replay_buffer_kwargs=options)
     assert again.replay_buffer.relabel is compute_reward
+    # the ratio is saved: given the function alone, a loaded model goes on relabelling as it was trained to
+    function_only = CRR.load(tmp_path / "m.zip", dataset=dataset, replay_buffer_kwargs=dict(relabel=compute_reward))
+    assert function_only.replay_buffer.relabel_ratio == 1.0
     again.learn(2, reset_num_timesteps=False)
     with pytest.raises(ValueError, match=r"\['n_step'\] are not options of the offline replay buffer"):
         CRR("MultiInputPolicy", dataset=dataset, replay_buffer_kwargs=dict(n_step=3))

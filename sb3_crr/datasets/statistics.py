@@ -14,7 +14,9 @@ def observation_statistics(dataset: OfflineDataset, eps: float = 1e-6) -> tuple[
     Mean and standard deviation of the observations over every row (final observations included), per feature.
 
     :param dataset: the dataset
-    :param eps: floor of the standard deviation, so that a constant feature normalises to 0 instead of dividing by 0
+    :param eps: a feature whose standard deviation is below ``eps`` is constant in the data: its std is set to 1, so
+        that it is centred only (as scikit-learn's ``StandardScaler`` treats zero-variance features), not divided by
+        ~0, which would multiply any departure from its one value at evaluation by ~1/eps
     :return: ``(mean, std)`` as float32 arrays of the observation shape; dicts of them for Dict observations
     """
 
@@ -30,7 +32,7 @@ def observation_statistics(dataset: OfflineDataset, eps: float = 1e-6) -> tuple[
                 release_rows(array, start, start + step)
         mean = total / len(array)
         std = np.sqrt(np.maximum(squares / len(array) - np.square(mean), 0.0))
-        return mean.astype(np.float32), np.maximum(std, eps).astype(np.float32)
+        return mean.astype(np.float32), np.where(std < eps, 1.0, std).astype(np.float32)
 
     if isinstance(dataset.observations, dict):
         pairs = {key: stats(value) for key, value in dataset.observations.items()}
