@@ -131,6 +131,15 @@ def _onnx_export(module: ExportablePolicy, example: tuple[th.Tensor, ...], space
     )
 
 
+# onnxruntime's names of input types, and the NumPy dtypes that feed them
+_ONNX_DTYPES = {
+    "tensor(float)": np.float32,
+    "tensor(double)": np.float64,
+    "tensor(uint8)": np.uint8,
+    "tensor(int64)": np.int64,
+}
+
+
 def load_exported(path: str | os.PathLike) -> Any:
     """
     Load an exported policy as a callable ``f(*observations: np.ndarray) -> np.ndarray`` (onnxruntime for ONNX).
@@ -142,7 +151,18 @@ def load_exported(path: str | os.PathLike) -> Any:
         import onnxruntime
 
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        names = [node.name for node in session.get_inputs()]
-        return lambda *obs: session.run(None, dict(zip(names, obs)))[0]
+        inputs = [(node.name, _ONNX_DTYPES.get(node.type)) for node in session.get_inputs()]
+
+        def run(*obs: np.ndarray) -> np.ndarray:
+            # each input in the dtype the graph declares (float64 observations as float32), as the TorchScript path does
+            feed = {name: np.asarray(o, dtype=dtype) if dtype else np.asarray(o) for (name, dtype), o in zip(inputs, obs)}
+            return session.run(None, feed)[0]
+
+        return run
     module = th.export.load(str(path)).module() if path.suffix == ".pt2" else th.jit.load(str(path))
-    return lambda *obs: module(*(th.as_tensor(o) for o in obs)).detach().numpy()
+
+    def as_input(obs: np.ndarray) -> th.Tensor:  # float observations as float32, what the policy computes in
+        array = np.asarray(obs)
+        return th.as_tensor(array, dtype=th.float32 if np.issubdtype(array.dtype, np.floating) else None)
+
+    return lambda *obs: module(*(as_input(o) for o in obs)).detach().numpy()

@@ -109,6 +109,8 @@ def _check_trainable(model: OfflineAlgorithm) -> None:
         raise TypeError(f"train_many: {name} does not split its step into _step_inputs and _step_losses; use learn().")
     if model.replay_buffer is None:
         raise ValueError(f"train_many: a {name} has no dataset to learn from; pass dataset=... when building it.")
+    if getattr(model, "recurrent", False):
+        raise ValueError(f"train_many: a recurrent {name} trains on windows of episodes, which are not stacked; use learn().")
     if model.precision == "fp16":
         raise ValueError("train_many: fp16's gradient scaler would skip a step for all models at once; use bf16 or learn().")
     if model.on_nonfinite == "skip":

@@ -70,6 +70,16 @@ def normalizes_by_default(space: spaces.Space | None) -> bool:
     return isinstance(space, spaces.Box) and not is_image_space(space, check_channels=False)
 
 
+def check_normalizable(space: spaces.Space | None) -> None:
+    """:raise ValueError: for image observations, which their ``normalize_images`` scaling (/255) already scales."""
+    if isinstance(space, spaces.Box) and is_image_space(space, check_channels=False):
+        raise ValueError(
+            f"normalize_observations=True on image observations {space.shape}: images are scaled by the policy's "
+            "normalize_images (/255), and standardising them as well would scale them twice. Leave "
+            "normalize_observations at None (images keep their own scaling)."
+        )
+
+
 class OfflineAlgorithm(OffPolicyAlgorithm):
     """
     An off-policy algorithm that learns from a dataset only; the env is never stepped.
@@ -215,6 +225,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.max_grad_norm = max_grad_norm
         if normalize_observations is None:
             normalize_observations = normalizes_by_default(getattr(self, "observation_space", None))
+        elif normalize_observations:
+            check_normalizable(getattr(self, "observation_space", None))
         self.normalize_observations = normalize_observations
         self.reward_scale = reward_scale
         self.on_nonfinite = on_nonfinite

@@ -23,6 +23,7 @@ from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
 from sb3_crr.datasets import OfflineDataset, implied_support, load_dataset, observation_statistics
 from sb3_crr.datasets.dataset import ObsArray
+from sb3_crr.offline import check_normalizable, normalizes_by_default
 from sb3_crr.policies import DistributionalCritic
 from sb3_crr.resume import sampler_seed
 
@@ -75,7 +76,18 @@ def as_actor(policy: Any, deterministic: bool = True) -> Actor:
     :return: a function from a batch of observations to a ``(B, *action_shape)`` array of actions
     """
     if hasattr(policy, "predict"):
-        return lambda obs: np.asarray(policy.predict(obs, deterministic=deterministic)[0])
+
+        def act(obs: ObsArray) -> np.ndarray:
+            actions, state = policy.predict(obs, deterministic=deterministic)
+            if state is not None:
+                raise ValueError(
+                    f"policy: a {type(policy).__name__} with a recurrent policy acts from its memory of the episode, "
+                    "and the offline evaluation tools act on each observation alone; they would score a memoryless "
+                    "policy. Evaluate a recurrent policy in its env (sb3_crr.evaluation.evaluate)."
+                )
+            return np.asarray(actions)
+
+        return act
     if callable(policy):
         return lambda obs: np.asarray(policy(obs))
     raise TypeError(f"policy: a {type(policy).__name__} is neither an SB3 model/policy nor a function of observations.")
@@ -93,7 +105,11 @@ def model_q_function(model: Any) -> QFunction:
         policy.set_training_mode(False)
         obs_tensor, _ = policy.obs_to_tensor(obs)
         with th.no_grad():
-            q = policy.critic.q_value(obs_tensor, th.as_tensor(actions, dtype=th.float32, device=policy.device))
+            if isinstance(model.action_space, spaces.Discrete):  # Q(s, ·) of every action, then the taken one's
+                chosen = th.as_tensor(actions, device=policy.device).long().reshape(-1, 1)
+                q = policy.critic.q_values(obs_tensor).gather(1, chosen).squeeze(1)
+            else:
+                q = policy.critic.q_value(obs_tensor, th.as_tensor(actions, dtype=th.float32, device=policy.device))
         return (q / scale).cpu().numpy()
 
     return q_function
@@ -123,9 +139,12 @@ def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096) -> dict[st
     - ``initial_state_value``: mean over episodes of Q(s_0, π(s_0)) at their first observation, the critic's own
       estimate of the policy's discounted value;
     - ``average_value``: mean of Q(s, π(s)) over the transitions' observations;
-    - ``action_difference``: mean of ||π(s) − a||² (summed over action dimensions) to the dataset's actions.
+    - ``action_difference``: mean of ||π(s) − a||² (summed over action dimensions) to the dataset's actions; for
+      discrete actions, the fraction of states where π(s) ≠ a.
 
-    :param model: a CRR model (or one with ``predict``, ``gamma`` and ``policy.critic.q_value``)
+    A recurrent policy is an error (these metrics act on each observation alone, not from a memory of the episode).
+
+    :param model: a CRR model, continuous or discrete (or one with ``predict``, ``gamma`` and ``policy.critic.q_value``)
     :param dataset: an ``OfflineDataset`` or anything ``load_dataset`` reads (e.g. the validation side of
         :func:`split_dataset`)
     :param batch_size: observations per forward pass
@@ -143,12 +162,16 @@ def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096) -> dict[st
     )
     bootstrap = model.gamma * (1.0 - dataset.terminations.astype(np.float64))
     td_target = dataset.rewards.astype(np.float64) + bootstrap * values[rows + 1]
-    difference = (policy_actions[rows] - actions).reshape(dataset.n_transitions, -1)
+    if isinstance(dataset.action_space, spaces.Discrete):  # how often π disagrees with the data
+        action_difference = np.mean(policy_actions[rows].reshape(-1) != actions.reshape(-1))
+    else:
+        difference = (policy_actions[rows] - actions).reshape(dataset.n_transitions, -1)
+        action_difference = np.mean(np.sum(difference**2, axis=1))
     return {
         "td_error": float(np.mean((q_data - td_target) ** 2)),
         "initial_state_value": float(np.mean(values[dataset.episode_start_rows()])),
         "average_value": float(np.mean(values[rows])),
-        "action_difference": float(np.mean(np.sum(difference**2, axis=1))),
+        "action_difference": float(action_difference),
     }
 
 
@@ -214,7 +237,8 @@ class FQE:
         ``[v_min, v_max]``
     :param v_min: lowest atom (default: the value range the rewards imply, ``implied_support``)
     :param v_max: highest atom (default: likewise)
-    :param normalize_observations: normalise the critic's input by the dataset's mean and std (Box observations)
+    :param normalize_observations: normalise the critic's input by the dataset's mean and std; None: for flat Box
+        observations (not images, which the critic scales by /255, nor Dicts), as CRR does by default
     :param seed: seeds numpy, torch and random (SB3's ``set_random_seed``), or None
     :param device: ``"cpu"``, ``"cuda"`` or ``"auto"``
     """
@@ -233,7 +257,7 @@ class FQE:
         n_atoms: int = 1,
         v_min: float | None = None,
         v_max: float | None = None,
-        normalize_observations: bool = True,
+        normalize_observations: bool | None = None,
         seed: int | None = 0,
         device: th.device | str = "auto",
     ) -> None:
@@ -248,7 +272,12 @@ class FQE:
         self.device = get_device(device)
         self.n_updates = 0
         self.critic = self._make_critic([256, 256] if net_arch is None else net_arch, n_atoms, v_min, v_max)
-        if normalize_observations and isinstance(self.dataset.observation_space, spaces.Box):
+        space = self.dataset.observation_space
+        if normalize_observations is None:
+            normalize_observations = normalizes_by_default(space)
+        elif normalize_observations:
+            check_normalizable(space)
+        if normalize_observations and isinstance(space, spaces.Box):
             mean, std = observation_statistics(self.dataset)
             assert isinstance(mean, np.ndarray) and isinstance(std, np.ndarray)  # a Box's statistics are arrays
             self.critic.normalizer.set_statistics(mean, std)

@@ -298,3 +298,23 @@ def test_infos_keep_one_row_per_transition_survive_save_and_give_episode_success
     assert make_dataset().episode_successes is None
     with pytest.raises(DatasetError, match=r"infos\['is_success'\]: 19 rows, but the dataset has 20 transitions"):
         dataclasses.replace(dataset, infos={"is_success": success[:19]})
+    # they follow the dataset through selection, reward scaling and HDF5, flat or by episodes
+    np.testing.assert_array_equal(dataset.select_episodes([0, 2]).infos["is_success"], success[np.r_[0:5, 10:15]])
+    np.testing.assert_array_equal(scale_rewards(dataset, 0.5).infos["is_success"], success)
+    pytest.importorskip("h5py")
+    from sb3_crr.datasets import write_hdf5
+
+    for layout in ("d4rl", "episodes"):
+        write_hdf5(dataset, tmp_path / f"{layout}.hdf5", layout=layout)
+        np.testing.assert_array_equal(load_dataset(tmp_path / f"{layout}.hdf5").infos["is_success"], success)
+
+
+def test_integer_rewards_scale_to_floats_and_integer_box_bounds_survive_a_save(tmp_path):
+    base = make_dataset((3, 3))
+    counted = dataclasses.replace(base, rewards=np.array([1, 2, 3, 1, 2, 3], dtype=np.int64))
+    np.testing.assert_allclose(scale_rewards(counted, 0.5).rewards, [0.5, 1.0, 1.5, 0.5, 1.0, 1.5])
+    wide = spaces.Box(np.iinfo(np.int64).min, np.iinfo(np.int64).max, (3,), np.int64)
+    integers = dataclasses.replace(base, observations=base.observations.astype(np.int64), observation_space=wide)
+    integers.save(tmp_path / "ints.npz")
+    loaded = OfflineDataset.load(tmp_path / "ints.npz").observation_space
+    assert loaded == wide and loaded.high[0] == np.iinfo(np.int64).max

@@ -104,3 +104,17 @@ def test_the_behaviour_algorithm_must_fit_the_action_space():
         collect_replay(ENV_ID, 10, "DQN", progress_bar=False)
     with pytest.raises(ValueError, match="epsilon-greedily"):
         collect_replay("CartPole-v1", 10, "DQN", action_noise=0.1, progress_bar=False)
+
+
+def test_a_scripted_collection_rerun_for_more_episodes_collects_its_partial_last_chunk_again(tmp_path, monkeypatch):
+    from sb3_crr.datasets import chunked
+    from sb3_crr.datasets.scripted import uniform_random
+
+    args = dict(chunk_episodes=3, env_kwargs=dict(max_episode_steps=5), progress_bar=False)
+    out = tmp_path / "d.npz"
+    monkeypatch.setattr(chunked.shutil, "rmtree", lambda *a, **k: None)  # as if interrupted before the chunks went
+    assert chunked.collect_scripted("MountainCarContinuous-v0", uniform_random(), 5, out, **args).n_episodes == 5
+    again = chunked.collect_scripted("MountainCarContinuous-v0", uniform_random(), 6, out, **args)
+    whole = chunked.collect_scripted("MountainCarContinuous-v0", uniform_random(), 6, tmp_path / "whole.npz", **args)
+    assert again.n_episodes == again.metadata["n_episodes"] == 6
+    np.testing.assert_array_equal(again.actions, whole.actions)  # the same episodes as one run of 6

@@ -216,13 +216,13 @@ def test_an_optimize_memory_usage_buffer_keeps_every_step_with_exact_bootstrap_t
     truth = fill_buffer(buffer, 30, episode_length=5, terminal_every=1)
     with pytest.warns(UserWarning, match="handle_timeout_termination=False"):
         dataset = from_replay_buffer(buffer)
-    assert dataset.n_transitions == 29  # the last row holds the 29th step's next observation, not a step
-    np.testing.assert_array_equal(dataset.episode_lengths, [5] * 5 + [4])
-    np.testing.assert_array_equal(dataset.episode_terminated, [True] * 5 + [False])
+    assert dataset.n_transitions == 30  # the last step too: its next observation is the row after it
+    np.testing.assert_array_equal(dataset.episode_lengths, [5] * 6)
+    np.testing.assert_array_equal(dataset.episode_terminated, [True] * 6)
     rows = dataset.observation_rows()
-    np.testing.assert_array_equal(dataset.observations[rows], [step[1] for step in truth[:29]])
+    np.testing.assert_array_equal(dataset.observations[rows], [step[1] for step in truth])
     bootstrapped = ~dataset.terminations  # the lost final observations are never bootstrapped from
-    expected_next = np.array([step[4] for step in truth[:29]])
+    expected_next = np.array([step[4] for step in truth])
     np.testing.assert_array_equal(dataset.observations[rows + 1][bootstrapped], expected_next[bootstrapped])
 
 
@@ -356,7 +356,7 @@ def test_any_optimize_memory_usage_buffer_keeps_exact_bootstrap_targets(buffer_s
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # no timeouts recorded: every done is read as terminal
         dataset = from_replay_buffer(buffer)
-    expected = truth[-(buffer_size - 1) :] if n_steps >= buffer_size else truth[:-1]
+    expected = truth[-(buffer_size - 1) :] if n_steps >= buffer_size else truth
     assert dataset.n_transitions == len(expected)
     rows = dataset.observation_rows()
     np.testing.assert_array_equal(dataset.observations[rows], [step[1] for step in expected])

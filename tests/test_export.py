@@ -28,6 +28,7 @@ def test_exported_deterministic_policy_gives_predicts_actions(model, fmt, tmp_pa
     expected, _ = model.predict(obs, mode="deterministic")
     np.testing.assert_allclose(run(obs), expected, atol=1e-5)
     np.testing.assert_allclose(run(obs[:1]), expected[:1], atol=1e-5)  # the batch dimension is dynamic
+    np.testing.assert_allclose(run(obs.astype(np.float64)), expected, atol=1e-5)  # float64 observations, as predict takes
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])

@@ -145,3 +145,17 @@ def test_push_refuses_a_model_of_another_env(trained: pathlib.Path, tmp_path: pa
     with pytest.raises(ValueError, match="--env: the model was trained on 'SomethingElse-v0'"):
         main(["push_to_hub", "--algo", "crr", "--env", ENV_ID, "-f", str(logs), "-orga", ORGA, "--no-upload",
               "--local-repo-path", str(tmp_path / "hub")])  # fmt: skip
+
+
+def test_push_loads_and_names_a_baseline_by_its_own_class(trained: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("huggingface_hub.HfApi", NoNetwork)
+    entry = {"policy": "MlpPolicy", "n_timesteps": 10, "batch_size": 16, "dataset": str(trained / "point.npz"),
+             "policy_kwargs": "dict(net_arch=[16])"}  # fmt: skip
+    conf = write_yaml(trained / "d4pg.yml", {ENV_ID: entry})
+    main(["train", "--algo", "d4pg", "--env", ENV_ID, "-conf", conf, "-f", str(trained / "logs"), "--eval-freq", "-1",
+          "--seed", "0", "--num-threads", "1"])  # fmt: skip
+    main(["push_to_hub", "--algo", "d4pg", "--env", ENV_ID, "-f", str(trained / "logs"), "-orga", ORGA,
+          "--local-repo-path", str(trained / "hub"), "--n-eval-episodes", "1", "--no-upload"])  # fmt: skip
+    readme = (trained / "hub" / f"d4pg-{ENV_ID}" / "README.md").read_text()
+    assert "D4PG" in readme and "BC (CRR" not in readme
+    assert json.loads((trained / "hub" / f"d4pg-{ENV_ID}" / "results.json").read_text())["mode"] == "deterministic"

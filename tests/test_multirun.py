@@ -192,3 +192,10 @@ def test_bf16_models_side_by_side_run_their_layers_in_bfloat16_as_alone():
     assert dtypes == [th.bfloat16, th.bfloat16]
     assert type(models[0].policy.actor.body.net[0]).forward is th.nn.Linear.forward  # the layers are plain again
     assert "forward" not in vars(models[0].policy.actor.body.net[0])
+
+
+def test_recurrent_models_are_a_clear_error_naming_learn():
+    from tests.test_recurrent import tiny as recurrent
+
+    with pytest.raises(ValueError, match=r"train_many: a recurrent CRR trains on windows .* use learn\(\)"):
+        train_many([recurrent(), recurrent()], 2)

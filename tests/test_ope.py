@@ -249,3 +249,49 @@ def test_evaluate_ope_prints_fqe_and_the_metrics_without_an_env(tmp_path, capsys
     for name in METRICS:
         assert name in out
     assert "episode returns" not in out  # no env evaluation was run
+
+
+def test_dataset_metrics_of_a_discrete_crr_read_the_taken_actions_q_and_the_disagreement_rate() -> None:
+    from tests.test_discrete import DiscreteBandit, mostly_wrong_dataset
+
+    dataset = mostly_wrong_dataset(200)
+    policy_kwargs = dict(net_arch=[16], n_atoms=5, v_min=-1.0, v_max=1.0)
+    model = CRR("MlpPolicy", DiscreteBandit(), dataset=dataset, batch_size=16, seed=0, policy_kwargs=policy_kwargs).learn(5)
+    metrics = dataset_metrics(model, dataset)
+    obs_rows = dataset.observation_rows()
+    with th.no_grad():
+        obs, _ = model.policy.obs_to_tensor(dataset.observations[obs_rows])
+        q_taken = model.critic.q_values(obs).numpy()[np.arange(dataset.n_transitions), dataset.actions.reshape(-1)]
+    acted, _ = model.predict(dataset.observations[obs_rows], deterministic=True)
+    assert metrics["action_difference"] == pytest.approx(np.mean(acted != dataset.actions.reshape(-1)))
+    # one-step episodes: every transition terminates, so the TD target is the reward
+    assert metrics["td_error"] == pytest.approx(np.mean((q_taken - dataset.rewards) ** 2), rel=1e-5)
+
+
+def test_the_offline_evaluation_tools_reject_a_recurrent_policy() -> None:
+    dataset = make_dataset(n_episodes=4, length=20)
+    recurrent = CRR(
+        "MlpLstmPolicy", BoxEnv(), dataset=dataset, batch_size=4, seed=0, sequence_length=5,
+        policy_kwargs=dict(net_arch=[16], lstm_hidden_size=8),
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="recurrent policy acts from its memory of the episode"):
+        FQE(recurrent, dataset, net_arch=[16], batch_size=8)
+
+
+def test_fqe_leaves_image_observations_to_their_own_scaling_and_refuses_to_standardise_them() -> None:
+    rng = np.random.default_rng(0)
+    n_episodes, length = 2, 4
+    truncations = np.zeros(n_episodes * length, bool)
+    truncations[length - 1 :: length] = True
+    images = OfflineDataset(
+        rng.integers(0, 255, (n_episodes * (length + 1), 3, 36, 36), dtype=np.uint8),
+        rng.uniform(-1, 1, (n_episodes * length, 1)).astype(np.float32), rng.random(n_episodes * length),
+        np.zeros(n_episodes * length, bool), truncations,
+        observation_space=spaces.Box(0, 255, (3, 36, 36), np.uint8), action_space=spaces.Box(-1, 1, (1,), np.float32),
+    )  # fmt: skip
+    zero = lambda obs: np.zeros((len(obs), 1), np.float32)  # noqa: E731
+    assert not FQE(zero, images, net_arch=[8], gamma=0.9).critic.normalizer._enabled  # /255 only, as CRR's default
+    with pytest.raises(ValueError, match="would scale them twice"):
+        FQE(zero, images, net_arch=[8], gamma=0.9, normalize_observations=True)
+    with pytest.raises(ValueError, match="would scale them twice"):
+        CRR("CnnPolicy", None, dataset=images, normalize_observations=True)

@@ -125,7 +125,7 @@ def collect_scripted(
     for first in range(0, episodes, chunk_episodes):
         indices = range(first, min(first + chunk_episodes, episodes))
         path = chunk_dir / f"chunk_{first:06d}.npz"
-        part = _load_chunk(path, config) if path.exists() else None
+        part = _load_chunk(path, config, indices) if path.exists() else None
         if part is None:
             part = _collect_chunk(env, behaviour, actuators, indices, seed, config)
             chunk_dir.mkdir(parents=True, exist_ok=True)
@@ -164,13 +164,16 @@ def _collect_chunk(
     return concatenate(parts, metadata={"chunk_config": config, "episodes": [indices.start, indices.stop]})
 
 
-def _load_chunk(path: pathlib.Path, config: dict[str, Any]) -> OfflineDataset:
+def _load_chunk(path: pathlib.Path, config: dict[str, Any], indices: range) -> OfflineDataset | None:
+    """The chunk on disk, or None where it holds other episodes than ``indices`` (``episodes`` changed: collect again)."""
     part = OfflineDataset.load(path)
     if part.metadata.get("chunk_config") != json.loads(json.dumps(config)):
         raise DatasetError(
             f"{path}: this chunk was collected with other arguments ({part.metadata.get('chunk_config')}); rerun with "
             f"those, or remove {path.parent} to start over."
         )
+    if part.metadata.get("episodes") != [indices.start, indices.stop]:
+        return None  # e.g. the last chunk of a run asked for fewer episodes: its episodes are collected again
     return part
 
 

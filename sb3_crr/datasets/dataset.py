@@ -171,6 +171,7 @@ class OfflineDataset:
             observation_space=self.observation_space,
             action_space=self.action_space,
             metadata=metadata,
+            infos={key: value[steps] for key, value in self.infos.items()},
         )
         from sb3_crr.datasets.card import return_statistics
 
@@ -457,8 +458,10 @@ def _parse_space(description: dict[str, Any]) -> spaces.Space:
     if kind == "Box":
         dtype = np.dtype(description["dtype"])
         shape = tuple(description["shape"])
-        low = np.array(description["low"], dtype=np.float64).reshape(shape)
-        high = np.array(description["high"], dtype=np.float64).reshape(shape)
+        # integer bounds straight into their dtype: through float64, int64's extremes (2**63 - 1) would not come back
+        bound_dtype = dtype if np.issubdtype(dtype, np.integer) else np.float64
+        low = np.array(description["low"], dtype=bound_dtype).reshape(shape)
+        high = np.array(description["high"], dtype=bound_dtype).reshape(shape)
         return spaces.Box(low.astype(dtype), high.astype(dtype), shape=shape, dtype=dtype)
     if kind == "Discrete":
         return spaces.Discrete(description["n"], start=description.get("start", 0))

@@ -33,7 +33,8 @@ def read_hdf5(path: str | os.PathLike, mmap: bool = False) -> OfflineDataset:
     Read an HDF5 file: D4RL's layout (``observations, actions, rewards, terminals, timeouts[, next_observations]``),
     the flat one with gymnasium's names, or the episode layout (``write_hdf5(..., layout="episodes")``). Dict
     observations are groups ``observations/<key>`` (and ``next_observations/<key>``). Other datasets and groups
-    in the file (``infos/...``, ``metadata/...``) are ignored. Arrays keep their own dtype (images stay ``uint8``).
+    in the file (``metadata/...``; D4RL's ``infos/...``) are ignored, except the per-transition ``infos/<key>`` of a
+    file ``write_hdf5`` wrote. Arrays keep their own dtype (images stay ``uint8``).
 
     :param path: the ``.hdf5`` / ``.h5`` file
     :param mmap: memory-map the arrays instead of reading them (the episode layout, datasets stored contiguous and
@@ -48,6 +49,9 @@ def read_hdf5(path: str | os.PathLike, mmap: bool = False) -> OfflineDataset:
         with h5py.File(path, "r") as file:
             arrays = {name: _read(file[name], path, mmap, h5py) for name in FIELDS if name in file}
             header = json.loads(file.attrs[HEADER_ATTR]) if HEADER_ATTR in file.attrs else {}
+            ours = isinstance(header, dict) and str(header.get("format", "")).startswith("sb3_crr.OfflineDataset/")
+            # our own files' infos are one row per transition in the dataset's order (D4RL's are not read)
+            infos = {key: file["infos"][key][()] for key in sorted(file["infos"])} if ours and "infos" in file else {}
     except DatasetError:
         raise
     except (OSError, KeyError, ValueError, TypeError, RuntimeError) as error:  # h5py's errors of a damaged file
@@ -63,13 +67,17 @@ def read_hdf5(path: str | os.PathLike, mmap: bool = False) -> OfflineDataset:
         )
     metadata = header.get("metadata", {}) if isinstance(header, dict) else {}
     metadata.setdefault("source", str(path))
-    return from_arrays(
+    dataset = from_arrays(
         arrays,
         str(path),
         observation_space=_space_from_json(header.get("observation_space")) if isinstance(header, dict) else None,
         action_space=_space_from_json(header.get("action_space")) if isinstance(header, dict) else None,
         metadata=metadata,
     )
+    if infos:  # checked against the transitions (a rebuild through replace would check the observations again)
+        dataset.infos = {key: np.asarray(value) for key, value in infos.items()}
+        dataset._check_consistency()
+    return dataset
 
 
 def _read(node: Any, path: pathlib.Path, mmap: bool, h5py: Any) -> Any:
@@ -117,6 +125,10 @@ def write_hdf5(dataset: OfflineDataset, path: str | os.PathLike, compression: st
                     _write_array(group, key, np.asarray(array), compression)
             else:
                 _write_array(file, name, np.asarray(value), compression)
+        if dataset.infos:
+            group = file.create_group("infos")
+            for key, array in dataset.infos.items():
+                _write_array(group, key, np.asarray(array), compression)
         file.attrs[HEADER_ATTR] = json.dumps(header)
 
 

@@ -64,11 +64,14 @@ def from_replay_buffer(buffer: ReplayBuffer, unscale_actions: bool = True) -> Of
     size = buffer.buffer_size if buffer.full else buffer.pos
     optimize = bool(getattr(buffer, "optimize_memory_usage", False))
     if optimize:
-        # The row at ``pos`` holds the next observation of step ``pos - 1``, not a step of its own (SB3 never samples it).
-        steps = (np.arange(1, buffer.buffer_size) + buffer.pos) % buffer.buffer_size if buffer.full else np.arange(size - 1)
+        # Step i's next observation is row i + 1. Not full, the row at ``pos`` holds the last step's (step pos - 1 is a
+        # whole transition, as SB3 samples it); full, the row at ``pos`` was overwritten by the step before it, so the
+        # oldest step is dropped (SB3 never samples it either).
         if buffer.full:
+            steps = (np.arange(1, buffer.buffer_size) + buffer.pos) % buffer.buffer_size
             next_index = (steps + 1) % buffer.buffer_size
         else:
+            steps = np.arange(size)
             next_index = steps + 1
     else:
         steps = (np.arange(buffer.buffer_size) + buffer.pos) % buffer.buffer_size if buffer.full else np.arange(size)

@@ -48,20 +48,23 @@ def scale_rewards(dataset: OfflineDataset, scale: float, shift: float = 0.0) -> 
     :param dataset: the dataset (left unchanged)
     :param scale: multiplier of the rewards, ``> 0`` (a negative one would turn the task around)
     :param shift: added after scaling
-    :return: the new dataset, sharing the other arrays with ``dataset``
+    :return: the new dataset, sharing the other arrays (and ``infos``) with ``dataset``; integer rewards become float32
     """
     if not scale > 0:
         raise ValueError(f"scale: {scale} must be > 0.")
     metadata = dict(dataset.metadata)
     previous = metadata.get("reward_transform", {"scale": 1.0, "shift": 0.0})
     metadata["reward_transform"] = {"scale": previous["scale"] * scale, "shift": previous["shift"] * scale + shift}
+    # integer rewards become float32: scaled in their own dtype they would be truncated (0.5 * 1 -> 0)
+    dtype = dataset.rewards.dtype if np.issubdtype(dataset.rewards.dtype, np.floating) else np.float32
     return OfflineDataset(
         dataset.observations,
         dataset.actions,
-        (dataset.rewards * scale + shift).astype(dataset.rewards.dtype),
+        (dataset.rewards * scale + shift).astype(dtype),
         dataset.terminations,
         dataset.truncations,
         observation_space=dataset.observation_space,
         action_space=dataset.action_space,
         metadata=metadata,
+        infos=dataset.infos,
     )

@@ -1,13 +1,13 @@
 """
-``python -m sb3_crr.zoo push_to_hub | load_from_hub``: rl-zoo's Hugging Face hub commands for ``--algo crr`` and
-``--algo bc``, with a model card that names the env and the dataset the model learnt from (its card: source, size,
-returns).
+``python -m sb3_crr.zoo push_to_hub | load_from_hub``: rl-zoo's Hugging Face hub commands for the zoo's offline
+algorithms (``--algo crr | bc | d4pg | abm | bcq``), with a model card that names the env and the dataset the model
+learnt from (its card: source, size, returns).
 
 ``push_to_hub`` follows rl-zoo's: the same flags (but video: record one with ``record_video``) and the same repo
 folder (``{algo}-{env}.zip`` and its unzipped copy, ``config.yml``, ``args.yml``, ``env_kwargs.yml``,
 ``train_eval_metrics.zip``, ``README.md``), plus ``dataset_card.json`` and ``results.json``. ``--no-upload``
 writes that folder under ``--local-repo-path`` and stops before the network. ``load_from_hub`` is rl-zoo's own,
-run with CRR and BC registered.
+run with the offline algorithms registered.
 """
 
 from __future__ import annotations
@@ -33,16 +33,19 @@ from huggingface_sb3 import EnvironmentName, ModelName, ModelRepoId
 from rl_zoo3.utils import create_test_env, get_model_path, get_saved_hyperparams
 
 from sb3_crr.acting import ACTING_MODES
-from sb3_crr.crr import CRR
 from sb3_crr.evaluation import evaluate
+from sb3_crr.offline import OfflineAlgorithm
 from sb3_crr.zoo.experiment import OFFLINE_ALGOS
+from sb3_crr.zoo.hyperparams import ALGORITHMS
 from sb3_crr.zoo.registration import register
 
+# how a model card names each algorithm of --algo
+ALGORITHM_NAMES = {"crr": "CRR", "bc": "BC (CRR with the constant filter)", "d4pg": "D4PG", "abm": "ABM", "bcq": "BCQ"}
 CITATION = "Critic Regularized Regression (Wang, Novikov, Żołna et al., NeurIPS 2020, arXiv 2006.15134)"
 
 
 def build_push_parser() -> argparse.ArgumentParser:
-    """rl-zoo's ``push_to_hub`` flags for CRR and BC (no video), and ``--no-upload``, ``--local-repo-path``."""
+    """rl-zoo's ``push_to_hub`` flags for the offline algorithms (no video), and ``--no-upload``, ``--local-repo-path``."""
     parser = argparse.ArgumentParser(prog="python -m sb3_crr.zoo push_to_hub", description=__doc__.strip().split("\n\n")[0])
     parser.add_argument("--env", help="environment ID", type=EnvironmentName, required=True)
     parser.add_argument("-f", "--folder", help="log folder", type=str, required=True)
@@ -66,7 +69,7 @@ def build_push_parser() -> argparse.ArgumentParser:
 
 def push_main(argv: Sequence[str] | None = None) -> pathlib.Path:
     """
-    Write a trained CRR/BC model's hub repo folder (and upload it unless ``--no-upload``).
+    Write a trained offline model's hub repo folder (and upload it unless ``--no-upload``).
 
     :param argv: the flags of :func:`build_push_parser` (default: ``sys.argv[1:]``)
     :return: the repo folder
@@ -81,7 +84,7 @@ def push_main(argv: Sequence[str] | None = None) -> pathlib.Path:
     )
     hyperparams, stats_path = get_saved_hyperparams(os.path.join(log_path, env_name), test_mode=True)
     env_kwargs = _saved_env_kwargs(pathlib.Path(log_path) / env_name / "args.yml")
-    model = CRR.load(model_path, device=args.device)
+    model = ALGORITHMS[args.algo].load(model_path, device=args.device)
     if model.env_id is not None and model.env_id != env_name.gym_id:
         raise ValueError(f"--env: the model was trained on {model.env_id!r}, not {env_name.gym_id!r}; push it under its env.")
     results = _evaluate(args, model, stats_path, hyperparams, env_kwargs) if args.n_eval_episodes > 0 else None
@@ -102,7 +105,11 @@ def push_main(argv: Sequence[str] | None = None) -> pathlib.Path:
 
 
 def _evaluate(
-    args: argparse.Namespace, model: CRR, stats_path: str | None, hyperparams: dict[str, Any], env_kwargs: dict[str, Any]
+    args: argparse.Namespace,
+    model: OfflineAlgorithm,
+    stats_path: str | None,
+    hyperparams: dict[str, Any],
+    env_kwargs: dict[str, Any],
 ) -> dict[str, Any]:
     """Evaluate in the env made as rl-zoo's ``enjoy`` makes it (the run's wrappers); :return: ``results.json``."""
     env_id = args.env.gym_id
@@ -110,7 +117,7 @@ def _evaluate(
         env_id, n_envs=1, stats_path=stats_path, seed=args.seed, log_dir=None, should_render=False,
         hyperparams=deepcopy(hyperparams), env_kwargs=env_kwargs,
     )  # fmt: skip
-    mode = args.mode or model.acting_mode
+    mode: str = args.mode or model.policy.acting_mode  # type: ignore[assignment]
     result = evaluate(model, eval_env, n_episodes=args.n_eval_episodes, mode=mode)
     eval_env.close()
     return {"env_id": env_id, "mean_reward": result.mean, "std_reward": result.std,
@@ -136,7 +143,7 @@ def _saved_env_kwargs(args_path: pathlib.Path) -> dict[str, Any]:
 
 def write_repo_folder(
     folder: pathlib.Path,
-    model: CRR,
+    model: OfflineAlgorithm,
     model_name: str,
     log_path: pathlib.Path,
     env_name: str,
@@ -215,20 +222,25 @@ def _dataset_section(card: dict[str, Any] | None) -> str:
 
 
 def model_card(
-    algo: str, env_id: str, organization: str, model: CRR, hyperparams: dict[str, Any], results: dict[str, Any] | None
+    algo: str,
+    env_id: str,
+    organization: str,
+    model: OfflineAlgorithm,
+    hyperparams: dict[str, Any],
+    results: dict[str, Any] | None,
 ) -> str:
     """
     The README of the hub repo: what was trained, on which dataset (source, size, returns) and for which env, how
     it scored, and the commands that download, run, evaluate and retrain it.
 
-    :param algo: ``"crr"`` or ``"bc"``
+    :param algo: ``"crr"``, ``"bc"`` or another offline algorithm of the zoo (``"d4pg"``, ``"abm"``, ``"bcq"``)
     :param env_id: the env id
     :param organization: the hub organisation (for the download command)
     :param model: the model (its ``dataset_card`` and ``num_timesteps``)
     :param hyperparams: the run's hyperparameters
     :param results: the evaluation in the env, or None
     """
-    name = "CRR" if algo == "crr" else "BC (CRR with the constant filter)"
+    name = ALGORITHM_NAMES.get(algo, algo.upper())
     if results is None:
         evaluation = "Not evaluated in the env when it was pushed.\n"
     else:
@@ -273,7 +285,8 @@ python -m sb3_crr.zoo push_to_hub --algo {algo} --env {env_id} -f logs/ -orga {o
 
 def load_main(argv: Sequence[str] | None = None) -> None:
     """
-    rl-zoo's ``load_from_hub`` with CRR and BC registered: download ``{orga}/{algo}-{env}`` into the zoo's log folder.
+    rl-zoo's ``load_from_hub`` with the offline algorithms registered: download ``{orga}/{algo}-{env}`` into the zoo's
+    log folder.
 
     :param argv: rl-zoo's ``load_from_hub`` flags (default: ``sys.argv[1:]``)
     """
