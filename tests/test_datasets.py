@@ -318,3 +318,11 @@ def test_integer_rewards_scale_to_floats_and_integer_box_bounds_survive_a_save(t
     integers.save(tmp_path / "ints.npz")
     loaded = OfflineDataset.load(tmp_path / "ints.npz").observation_space
     assert loaded == wide and loaded.high[0] == np.iinfo(np.int64).max
+
+
+def test_metadata_with_numpy_values_saves_as_plain_json_and_other_objects_are_a_clear_error(tmp_path):
+    dataset = dataclasses.replace(make_dataset(), metadata={"gamma": np.float32(0.5), "n": np.int64(3), "seeds": np.arange(2)})
+    dataset.save(tmp_path / "d.npz")
+    assert OfflineDataset.load(tmp_path / "d.npz").metadata == {"gamma": 0.5, "n": 3, "seeds": [0, 1]}
+    with pytest.raises(DatasetError, match="metadata: .* saved as JSON"):
+        dataclasses.replace(dataset, metadata={"policy": object()}).save(tmp_path / "e.npz")

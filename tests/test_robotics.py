@@ -352,3 +352,15 @@ def test_crr_relabels_goals_through_replay_buffer_kwargs_and_asks_for_the_functi
     again.learn(2, reset_num_timesteps=False)
     with pytest.raises(ValueError, match=r"\['n_step'\] are not options of the offline replay buffer"):
         CRR("MultiInputPolicy", dataset=dataset, replay_buffer_kwargs=dict(n_step=3))
+
+
+def test_rollout_policy_keeps_a_dict_envs_observations_as_one_array_per_key():
+    from stable_baselines3 import SAC
+
+    from sb3_crr.datasets.collect import rollout_policy
+
+    kwargs = dict(flatten=False, max_episode_steps=4)
+    model = SAC("MultiInputPolicy", make_env("FetchReach-v4", **kwargs), policy_kwargs=dict(net_arch=[8]), seed=0)
+    dataset = rollout_policy(model, "FetchReach-v4", 8, progress_bar=False, env_kwargs=kwargs)
+    assert set(dataset.observations) == {"observation", "achieved_goal", "desired_goal"}
+    assert dataset.observations["observation"].shape == (dataset.n_transitions + dataset.n_episodes, 10)

@@ -257,7 +257,7 @@ def rollout_policy(
     bar.close()
     env.close()
     dataset = OfflineDataset(
-        np.asarray(observations),
+        _stack_observations(observations),
         np.asarray(actions),
         np.asarray(rewards, dtype=np.float32),
         np.asarray(terminations),
@@ -308,6 +308,13 @@ def _load_model(path: str | os.PathLike) -> BaseAlgorithm:
         except Exception as error:  # a model of another class fails in SB3's own checks
             errors.append(f"{algo.__name__}: {type(error).__name__}")
     raise ValueError(f"--policy {path}: no SB3 algorithm could load it ({'; '.join(errors)}).")
+
+
+def _stack_observations(observations: list[Any]) -> Any:
+    """:return: the observations as one array, or one array per key for Dict observations (``flatten=False``)."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
+    return np.asarray(observations)
 
 
 def _jsonable(value: Any) -> Any:

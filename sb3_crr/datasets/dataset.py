@@ -354,11 +354,19 @@ class OfflineDataset:
             (np.savez_compressed if compress else np.savez)(file, **arrays)  # type: ignore[arg-type]
 
     def header(self) -> dict[str, Any]:
-        """The JSON header our files carry: the format, the spaces and the metadata."""
+        """The JSON header our files carry: the format, the spaces and the metadata (NumPy values as plain ones)."""
+        metadata = _json_ready(self.metadata)
+        try:
+            json.dumps(metadata)
+        except (TypeError, ValueError) as error:
+            raise DatasetError(
+                f"metadata: {error}; a dataset's metadata is saved as JSON, so its values must be numbers, strings, "
+                "booleans, None, lists or dicts of them (NumPy scalars and arrays are converted)."
+            ) from error
         return {
             "format": "sb3_crr.OfflineDataset",
             "version": 1,
-            "metadata": self.metadata,
+            "metadata": metadata,
             "observation_space": _space_to_json(self.observation_space),
             "action_space": _space_to_json(self.action_space),
         }
@@ -436,6 +444,19 @@ def _space_to_json(space: spaces.Space | None) -> Any:
     if isinstance(space, spaces.MultiBinary):
         return {"type": "MultiBinary", "n": np.asarray(space.n).tolist()}
     raise DatasetError(f"observation/action space {space} cannot be saved; Box, Discrete, MultiBinary and Dict are supported.")
+
+
+def _json_ready(value: Any) -> Any:
+    """``value`` with NumPy scalars and arrays (and tuples) as the Python numbers and lists JSON holds."""
+    if isinstance(value, dict):
+        return {key: _json_ready(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def _space_from_json(description: Any) -> spaces.Space | None:
