@@ -161,11 +161,7 @@ def _paired(a: dict[int, float], b: dict[int, float]) -> str:
 
 
 def _mean_se(values: dict[int, float]) -> str:
-    import numpy as np
-
-    array = np.array(list(values.values()))
-    se = array.std(ddof=1) / np.sqrt(len(array)) if len(array) > 1 else 0.0
-    return f"{array.mean():.0f} ± {se:.0f}"
+    return stats.format_mean_se(values.values(), digits=0)
 
 
 def factor_table(rows: Sequence[dict[str, Any]], task: str, step: int) -> list[str]:

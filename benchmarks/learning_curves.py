@@ -134,8 +134,8 @@ def curves(rows: Sequence[dict[str, Any]]) -> Curves:
 
 
 def _mean_se(values: dict[int, float]) -> tuple[float, float]:
-    array = np.array(list(values.values()), dtype=np.float64)
-    return float(array.mean()), float(array.std(ddof=1) / np.sqrt(len(array))) if len(array) > 1 else 0.0
+    """:return: mean and standard error over the seeds (NaN for one seed)"""
+    return stats.mean_se(values.values())
 
 
 def _is_default(agent: str, mode: str) -> bool:
@@ -147,8 +147,7 @@ def _is_default(agent: str, mode: str) -> bool:
 def _cell(values: dict[int, float] | None) -> str:
     if not values:
         return "—"
-    mean, se = _mean_se(values)
-    return f"{mean:.0f} ± {se:.0f}"
+    return stats.format_mean_se(values.values(), digits=0)
 
 
 def task_table(table: Curves, task: str, steps: Sequence[int]) -> list[str]:
@@ -192,9 +191,13 @@ def ratio_table(
             if not a or not b:
                 cells.append("—")
                 continue
-            ratio = _mean_se(a)[0] / _mean_se(b)[0]
+            mean_a, mean_b = _mean_se(a)[0], _mean_se(b)[0]
+            if not mean_b > 0:  # a ratio over a return of 0 or below reads nothing (or backwards)
+                cells.append(f"{mean_a:.0f} / {mean_b:.0f}")
+                continue
+            ratio = mean_a / mean_b
             ratios[step].append(ratio)
-            cells.append(f"{_mean_se(a)[0]:.0f} / {_mean_se(b)[0]:.0f} = **{ratio:.2f}x**")
+            cells.append(f"{mean_a:.0f} / {mean_b:.0f} = **{ratio:.2f}x**")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     means = [
         f"{np.mean(ratios[s]):.2f}x over {len(ratios[s])} task{'s' * (len(ratios[s]) > 1)}" if ratios[s] else "—"

@@ -40,7 +40,7 @@ from typing import Any
 from stable_baselines3.common.logger import KVWriter
 
 from benchmarks import d3rlpy_baselines
-from benchmarks.rows import SnapshotRow, append_rows, done_keys
+from benchmarks.rows import SnapshotRow, append_rows, done_runs
 from sb3_crr.encoders import PixelEncoder
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -466,8 +466,19 @@ def run_grid(
 
 def _pending(runs: Sequence[RunSpec], csv_path: pathlib.Path, log: Any) -> list[RunSpec]:
     """The runs not in the CSV yet whose datasets are there (the others are logged as skipped)."""
-    done = done_keys(csv_path)
+    done = done_runs(csv_path)
     todo = [spec for spec in runs if spec.key not in done]
+    for spec in runs:  # in the CSV already: not run again (its rows would be replaced), but say what it lacks
+        if spec.key in done:
+            outputs, steps = done[spec.key]
+            missing = sorted(set(spec.outputs) - outputs)
+            if missing or spec.protocol.total_steps not in steps:
+                log(
+                    f"warning: {spec.label} is in {csv_path} with {sorted(steps)} steps and {len(outputs)} columns, not "
+                    f"run again although this grid asks for {spec.protocol.total_steps} steps"
+                    + (f" and {missing}" if missing else "")
+                    + "; run it into another --out (its rows here would be replaced) and join the CSVs."
+                )
     skipped = [spec for spec in todo if not _dataset_available(spec.dataset)]
     for spec in skipped:
         log(f"skip {spec.label}: dataset {spec.dataset} is not there yet")

@@ -107,7 +107,17 @@ def load(path: pathlib.Path) -> list[dict[str, Any]]:
 
 def done_keys(path: pathlib.Path) -> set[tuple[str, str, int]]:
     """:return: the (run, task, seed) of every run with rows in the CSV"""
-    return {(row["run"], row["task"], int(row["seed"])) for row in read_rows(path)}
+    return set(done_runs(path))
+
+
+def done_runs(path: pathlib.Path) -> dict[tuple[str, str, int], tuple[set[tuple[str, str]], set[int]]]:
+    """:return: per (run, task, seed) in the CSV, the (preset, mode) columns its rows hold and its total steps"""
+    runs: dict[tuple[str, str, int], tuple[set[tuple[str, str]], set[int]]] = {}
+    for row in read_rows(path):
+        outputs, steps = runs.setdefault((row["run"], row["task"], int(row["seed"])), (set(), set()))
+        outputs.add((row["preset"], row["mode"]))
+        steps.add(int(row["total_steps"]))
+    return runs
 
 
 def append_rows(path: pathlib.Path, rows: Iterable[SnapshotRow | Mapping[str, Any]]) -> None:

@@ -52,17 +52,15 @@ def compare(a: Sequence[float], b: Sequence[float], paired: bool = False) -> tup
     """
     a_arr, b_arr = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     diff = float(a_arr.mean() - b_arr.mean())
-    if paired and len(a_arr) == len(b_arr) and len(a_arr) > 1:
-        se = standard_error(a_arr - b_arr)
-    else:
-        var_a = a_arr.var(ddof=1) / len(a_arr) if len(a_arr) > 1 else 0.0
-        var_b = b_arr.var(ddof=1) / len(b_arr) if len(b_arr) > 1 else 0.0
-        se = float(np.sqrt(var_a + var_b))
+    if paired and len(a_arr) == len(b_arr):
+        se = standard_error(a_arr - b_arr)  # NaN for one pair
+    else:  # a side of one seed has no variance to add: no standard error, no verdict
+        se = float(np.sqrt(standard_error(a_arr) ** 2 + standard_error(b_arr) ** 2))
     return diff, se, verdict(diff, se)
 
 
 def verdict(diff: float, se: float) -> str:
-    """``"better"`` / ``"worse"`` when ``diff`` is beyond 2 SE of zero, else ``"within noise"``."""
+    """``"better"`` / ``"worse"`` when ``diff`` is beyond 2 SE of zero, else ``"within noise"`` (a NaN SE too)."""
     if diff > N_STANDARD_ERRORS * se:
         return "better"
     return "worse" if diff < -N_STANDARD_ERRORS * se else "within noise"

@@ -120,8 +120,14 @@ class PixelEncoder(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim=len(cameras) * output_dim + proprio_dim)
         self.cameras = cameras
         self.proprioception = others
+        names = [_module_name(key) for key in cameras]
+        if len(set(names)) < len(names):
+            raise ValueError(
+                f"camera keys {cameras}: two of them name the same module once '.' becomes '_' (torch's module names "
+                "cannot hold a '.'); rename one so that each camera gets its own encoder."
+            )
         self.stacks = nn.ModuleDict(
-            {_module_name(key): ResNetStack(subspaces[key].shape or (), channels, blocks, output_dim) for key in cameras}
+            {name: ResNetStack(subspaces[key].shape or (), channels, blocks, output_dim) for name, key in zip(names, cameras)}
         )
 
     def forward(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
+from stable_baselines3.common.preprocessing import is_image_space
 
 from sb3_crr.observations import flatten_dict_observation, is_policy_layout, policy_space
 
@@ -132,10 +133,13 @@ def policy_observations(env: gym.Env, flatten: bool = True) -> gym.Env:
     Wrap ``env`` so that its observations are in the policies' layout; an env already in it is returned as it is.
 
     :param env: the env
-    :param flatten: one flat float32 vector (``MlpPolicy``); False keeps Dicts (one level deep) for ``MultiInputPolicy``
+    :param flatten: one flat float32 vector (``MlpPolicy``); False keeps Dicts (one level deep) for ``MultiInputPolicy``.
+        Image observations (a uint8 Box) stay images either way, for ``CnnPolicy``
     :return: the env, wrapped when needed
     """
     space = env.observation_space
+    if isinstance(space, spaces.Box) and is_image_space(space, check_channels=False):
+        return env  # SB3 transposes them to channel-first itself (VecTransposeImage)
     if flatten and (isinstance(space, spaces.Dict) or space.dtype != np.float32):
         if isinstance(space, (spaces.Dict, spaces.Box)):
             return Float32FlatObservation(env)

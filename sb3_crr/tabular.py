@@ -230,8 +230,10 @@ class EmpiricalMDP:
         for name, values, high in (
             ("states", states, n_states),
             ("actions", actions, n_actions),
-            ("next_states", next_states, n_states + 1),
+            ("next_states (of non-terminal transitions)", next_states[~terminals], n_states),  # n_states is s_term's
         ):
+            if len(values) == 0:
+                continue
             if values.min() < 0 or values.max() >= high:
                 raise ValueError(f"{name} must be indices in [0, {high}), got range [{values.min()}, {values.max()}]")
         counts = np.zeros((n_states, n_actions, n_states + 1))

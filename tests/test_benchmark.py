@@ -139,6 +139,18 @@ def test_local_grid_reports_a_crash_and_goes_on(pendulum_dataset: pathlib.Path, 
     assert [(r["task"], r["step"]) for r in rows] == [("pendulum", 2), ("pendulum", 4)]
 
 
+def test_a_run_in_the_csv_is_not_run_again_but_a_column_it_lacks_is_named(pendulum_dataset, tmp_path) -> None:
+    csv_path = tmp_path / "results.csv"
+    paper_tables.run_grid(_tiny_grid(pendulum_dataset, ["crr_exp"]), csv_path, backend="local", log=lambda line: None)
+    lines: list[str] = []
+    # the same run with its no-CWP twin: the twin's column is not in the CSV, and the run is not redone silently
+    assert (
+        paper_tables.run_grid(_tiny_grid(pendulum_dataset, ["crr_exp", "crr_exp_nocwp"]), csv_path, "local", log=lines.append)
+        == []
+    )
+    assert any("warning: crr_exp/pendulum/seed0" in line and "crr_exp_nocwp" in line for line in lines)
+
+
 @pytest.fixture(scope="module")
 def ray_session():
     """One local Ray for the file's Ray tests (``run_grid`` then leaves it running); its workers import benchmarks."""
@@ -307,6 +319,21 @@ def test_compare_pairs_seeds_and_calls_a_difference_real_beyond_two_standard_err
     assert diff == 1.0 and se == pytest.approx(np.sqrt(2 * 4 / 3)) and verdict == "within noise"
     assert stats.compare(other, better_each_seed, paired=True)[2] == "worse"
     assert stats.verdict(2.0, 1.0) == "within noise" and stats.verdict(2.01, 1.0) == "better"
+    # one seed has no spread to measure: no standard error, so no verdict, paired or not, against one or many
+    for a, b, paired in (([10.0], [5.0], False), ([10.0], [5.0], True), ([10.0], [5.0, 6.0, 7.0], False)):
+        diff, se, verdict = stats.compare(a, b, paired=paired)
+        assert np.isnan(se) and verdict == "within noise", (a, b, paired)
+
+
+def test_the_learning_curve_report_gives_no_ratio_over_a_return_of_zero_or_below() -> None:
+    from benchmarks.learning_curves import ratio_table
+
+    table = {
+        ("t", "crr_binary_max", "cwp"): {5000: {0: 4.0, 1: 6.0}},
+        ("t", "d3rlpy_crr", "predict"): {5000: {0: 0.0, 1: 0.0}},
+    }
+    lines = ratio_table(table, ["t"], [5000], ("crr_binary_max", "cwp"))
+    assert "| t | 5 / 0 |" in lines and lines[-1] == "| mean ratio | — |"
 
 
 def test_mean_se_is_the_sample_std_over_root_n_and_none_from_one_seed() -> None:

@@ -79,7 +79,8 @@ def test_learning_curve_ratios_and_pairs(tmp_path):
     # a longer budget run on fewer seeds: the seed count is given per budget
     longer = _row("d3rlpy_crr", "cartpole-swingup", 0, 20000, "predict", 300.0)
     append_rows(tmp_path / "results.csv", [{**longer, "run": "d3rlpy_crr_20k"}])
-    assert "| d3rlpy_crr | `predict` | 3 / 3 / 1 | 200 ± 0 | 200 ± 0 | 300 ± 0 |" in learning_curves.write_report(tmp_path)
+    # one seed at 50k: no standard error
+    assert "| d3rlpy_crr | `predict` | 3 / 3 / 1 | 200 ± 0 | 200 ± 0 | 300 ± nan |" in learning_curves.write_report(tmp_path)
     # two runs of one seed that disagree are an error, not silently one of them
     append_rows(tmp_path / "results.csv", [{**longer, "run": "d3rlpy_crr_rerun", "mean_return": 301.0}])
     with pytest.raises(ValueError, match="two different returns for d3rlpy_crr `predict` on cartpole-swingup, seed 0"):

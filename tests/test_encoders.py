@@ -43,6 +43,11 @@ def test_each_camera_has_its_own_stack_and_the_features_end_with_the_propriocept
     assert not th.allclose(changed[:, 8:16], features[:, 8:16])
 
 
+def test_camera_keys_that_would_share_one_encoder_are_an_error():
+    with pytest.raises(ValueError, match="name the same module once '.' becomes '_'"):
+        PixelEncoder(dict_space(cameras=("cam.left", "cam_left")), size="small", output_dim=8)
+
+
 def test_a_single_image_box_is_encoded_like_one_camera():
     encoder = PixelEncoder(spaces.Box(0, 255, (3, SIZE, SIZE), np.uint8), output_dim=8)
     assert encoder(th.rand(2, 3, SIZE, SIZE)).shape == (2, 8)

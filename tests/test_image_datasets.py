@@ -106,3 +106,41 @@ def test_a_mapped_channel_last_image_dataset_warns_it_is_read_into_memory_and_it
     again = CRR("CnnPolicy", None, dataset=load_dataset(tmp_path / "chw.npz", mmap=True), **kwargs)
     assert again.replay_buffer.mapped and type(again.replay_buffer.observations).__name__ == "FileTensor"
     again.learn(2)
+
+
+class _Camera(__import__("gymnasium").Env):
+    """Frames of 36x36 RGB, channel-last, as envs render them."""
+
+    def __init__(self) -> None:
+        from gymnasium import spaces
+
+        self.observation_space = spaces.Box(0, 255, (36, 36, 3), np.uint8)
+        self.action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_an_image_env_id_keeps_its_images_for_the_cnn_policy():
+    import gymnasium as gym
+
+    from sb3_crr import CRR
+    from sb3_crr.envs import make_env
+
+    gym.register("sb3_crr_test/Camera-v0", entry_point=_Camera, max_episode_steps=4)
+    assert make_env("sb3_crr_test/Camera-v0").observation_space.shape == (36, 36, 3)  # not a flat float32 vector
+    rng = np.random.default_rng(0)
+    truncations = np.zeros(8, bool)
+    truncations[3::4] = True
+    dataset = OfflineDataset(
+        rng.integers(0, 255, (10, 36, 36, 3), dtype=np.uint8), rng.uniform(-1, 1, (8, 1)).astype(np.float32),
+        rng.random(8), np.zeros(8, bool), truncations, metadata={"env_id": "sb3_crr_test/Camera-v0"},
+    )  # fmt: skip
+    kwargs = dict(batch_size=4, seed=0, policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(features_dim=8)))
+    for env in ("sb3_crr_test/Camera-v0", None):  # the id given, or the one the dataset's card names
+        model = CRR("CnnPolicy", env, dataset=dataset, **kwargs).learn(2)
+        assert model.observation_space.shape == (3, 36, 36)

@@ -104,6 +104,10 @@ def test_sampler_coherent_with_time_limit() -> None:
         assert not dataset.terminals.any()
     broken = TabularDataset(np.array([0]), np.array([0]), np.array([0.0]), np.array([1]), np.array([False]))
     assert not broken.is_coherent()
+    # a non-terminal transition into index S (the terminal state's) is not a state of the MDP
+    beyond = TabularDataset(np.array([0]), np.array([0]), np.array([0.0]), np.array([8]), np.array([False]))
+    with pytest.raises(ValueError, match=r"next_states \(of non-terminal transitions\) must be indices in \[0, 8\)"):
+        EmpiricalMDP.from_dataset(beyond, 8, 3, 0.9)
 
 
 @pytest.mark.parametrize("seed", range(3))
