@@ -317,9 +317,12 @@ def _run(
 class _Progress:
     """A run's snapshots so far, with the time they took; saved beside the model at every snapshot."""
 
-    def __init__(self, snapshots: list | None = None, eval_seconds: float = 0.0, seconds: float = 0.0, weights=None):
+    def __init__(
+        self, snapshots: list | None = None, eval_seconds: float = 0.0, seconds: float = 0.0, weights=None, model="model.zip"
+    ):
         self.snapshots: list[list[Any]] = snapshots or []
         self.eval_seconds, self.seconds_before, self.weights = eval_seconds, seconds, dict(weights or {})
+        self.model = model  # the file of the model these snapshots end with
         self.start = time.perf_counter()
 
     def elapsed(self) -> float:
@@ -327,19 +330,33 @@ class _Progress:
 
     @classmethod
     def resume(cls, folder: pathlib.Path) -> _Progress:
-        if not (folder / "progress.json").exists() or not (folder / "model.zip").exists():
+        if not (folder / "progress.json").exists():
             return cls()
         saved = json.loads((folder / "progress.json").read_text())
+        model = saved.get("model", "model.zip")
+        if not (folder / model).exists():
+            return cls()
         weights = {int(step): value for step, value in saved["weights"].items()}
-        return cls(saved["snapshots"], saved["eval_seconds"], saved["seconds"], weights)
+        return cls(saved["snapshots"], saved["eval_seconds"], saved["seconds"], weights, model)
 
     def save(self, folder: pathlib.Path, model: Any, weights: dict[int, float]) -> None:
+        """
+        The model under its step's name, then the progress naming it, then the older model goes: a run killed at any
+        point resumes from a model and the snapshots it ends with (a kill between the two writes leaves the old pair).
+        """
         from sb3_crr.atomic import atomic_path
 
-        model.save(folder / "model.zip")  # atomic, with the random states of an exact resume
-        progress = dict(snapshots=self.snapshots, eval_seconds=self.eval_seconds, seconds=self.elapsed(), weights=weights)
+        name = f"model_{model.num_timesteps}.zip"
+        model.save(folder / name)  # atomic, with the random states of an exact resume
+        progress = dict(
+            snapshots=self.snapshots, eval_seconds=self.eval_seconds, seconds=self.elapsed(), weights=weights, model=name
+        )
         with atomic_path(folder / "progress.json") as temporary:
             temporary.write_text(json.dumps(progress))
+        for older in folder.glob("model*.zip"):
+            if older.name != name:
+                older.unlink()
+        self.model = name
 
 
 def _train_crr(spec: RunSpec, dataset: Any, snapshot: Callable, state: _Progress, weights: _WeightFraction,
@@ -355,7 +372,7 @@ def _train_crr(spec: RunSpec, dataset: Any, snapshot: Callable, state: _Progress
     if spec.run in BASELINE_PRESETS:  # our baselines, with the networks of the CRR columns
         algorithm, kwargs = getattr(sb3_crr, spec.run.upper()), dict(policy_kwargs=dict(net_arch=[256, 256]))
     if state.snapshots and folder is not None:  # a retried run: on from its last snapshot
-        model = algorithm.load(folder / "model.zip", dataset=dataset, device="cpu")
+        model = algorithm.load(folder / state.model, dataset=dataset, device="cpu")
     else:
         recipe = task_recipe(spec.task)  # the task's policy and encoder (camera observations), under the preset's keywords
         kwargs = {**recipe, **kwargs, "batch_size": protocol.batch_size, "seed": spec.seed, "device": "cpu"}

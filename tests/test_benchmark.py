@@ -266,7 +266,10 @@ def test_a_stopped_local_grid_resumes_its_run_from_the_last_snapshot_exactly(pen
     grid = _tiny_grid(pendulum_dataset, ["crr_binary", "crr_binary_nocwp"])
     with pytest.raises(Stopped):
         paper_tables.run_grid(grid, csv_path, backend="local", log=lambda line: None, runner=_stops_after_first_snapshot)
-    assert not csv_path.exists() and (tmp_path / "checkpoints" / "crr_binary__pendulum__seed0" / "model.zip").exists()
+    folder = tmp_path / "checkpoints" / "crr_binary__pendulum__seed0"
+    assert not csv_path.exists() and [path.name for path in folder.glob("model*.zip")] == ["model_2.zip"]
+    # killed after a later snapshot's model was written but before its progress was: the pair before it is kept
+    (folder / "model_4.zip").write_bytes((folder / "model_2.zip").read_bytes())
     outcomes = paper_tables.run_grid(grid, csv_path, "local", log=lambda line: None, runner=_stops_after_first_snapshot)
     assert [o["error"] for o in outcomes] == [None]
     assert _results(csv_path) == uninterrupted  # the resumed run's rows are the uninterrupted run's, to the digit
