@@ -186,7 +186,8 @@ def _judge_on_dataset(model: CRR, args: argparse.Namespace) -> None:
     dataset = load_dataset(args.ope)
     gamma = model.gamma
     print(f"dataset: {dataset}")
-    print(f"dataset metrics (the model's critic and deterministic policy; gamma={gamma}, the dataset's reward units):")
+    mode = model.policy.acting_mode
+    print(f"dataset metrics (the model's critic, acting {mode!r}; gamma={gamma}, the dataset's reward units):")
     for name, value in dataset_metrics(model, dataset).items():
         print(f"  {name:<20} {value:.4g}")
     start = time.time()
@@ -326,7 +327,7 @@ def _add_export(commands: Any) -> None:
     export.add_argument(
         "--mode",
         default=None,
-        help="acting mode: deterministic, cwp (its greedy limit) or cwp_components (default: the model's)",
+        help="acting mode: deterministic, densest, cwp (its greedy limit) or cwp_components (default: the model's)",
     )
     export.set_defaults(run=_export)
 

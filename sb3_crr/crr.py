@@ -139,7 +139,7 @@ class CRR(OfflineAlgorithm):
         (see ``OfflineAlgorithm``)
     :param compile_step: ``torch.compile`` the step's forward pass (losses and statistics) at the first step; True
         for torch's default mode, or a mode name (``"reduce-overhead"``: CUDA graphs on a GPU). Off by default: on
-        CPU it compiles for minutes and gains 1.2-1.6x (benchmarks/results/speed.md); measure it with
+        CPU it compiles for minutes and gains about 1.0-1.3x (benchmarks/results/speed.md); measure it with
         ``benchmarks/speed.py --compile`` before using it
     :param precision: ``"fp32"``, ``"bf16"``, ``"bf16-matmul"`` (CPU) or ``"fp16"`` (CUDA): the networks' precision
         in the train step (see ``OfflineAlgorithm``)

@@ -351,7 +351,8 @@ def main(argv: Sequence[str] | None = None) -> OfflineDataset:
     """``python -m sb3_crr collect``: generate a dataset and write it with ``OfflineDataset.save``."""
     from sb3_crr.cli import OneLineParser
 
-    parser = OneLineParser(prog="python -m sb3_crr collect", description=__doc__.strip().splitlines()[0])
+    summary = __doc__.strip().split("\n\n")[0].replace("\n", " ")  # the docstring's first paragraph
+    parser = OneLineParser(prog="python -m sb3_crr collect", description=summary)
     parser.add_argument("--env", required=True, help="env id, e.g. dm_control/walker-walk-v0")
     parser.add_argument("--steps", type=int, default=None, help="env steps to log (not with --behaviour)")
     parser.add_argument("--out", default=None, help="output path (.npz is appended when missing)")
