@@ -105,7 +105,7 @@ def model_q_function(model: Any) -> QFunction:
         policy.set_training_mode(False)
         obs_tensor, _ = policy.obs_to_tensor(obs)
         with th.no_grad():
-            if isinstance(model.action_space, spaces.Discrete):  # Q(s, ·) of every action, then the taken one's
+            if isinstance(getattr(model, "action_space", None), spaces.Discrete):  # Q(s, ·), then the taken action's
                 chosen = th.as_tensor(actions, device=policy.device).long().reshape(-1, 1)
                 q = policy.critic.q_values(obs_tensor).gather(1, chosen).squeeze(1)
             else:
