@@ -69,7 +69,7 @@ CLAIMS = (
         "better",
     ),
     Claim(
-        "**Binary max ≥ binary on the easy tasks** (same acting mode; the paper's easy tasks: cartpole, walker):",
+        "**Binary max ≥ binary on the easy tasks** (same acting mode; the paper's easy tasks: cartpole, walker, finger):",
         (Comparison("crr_binary_max_nocwp", "crr_binary_nocwp"), Comparison("crr_binary_max", "crr_binary")),
         "no worse",
         easy_tasks_only=True,
@@ -188,6 +188,8 @@ class _Checker:
             return None
         xa, xb = self.scores[(task, a)], self.scores[(task, b)]
         seeds = sorted(set(xa) & set(xb)) if paired else None
+        if seeds is not None and not seeds:  # a paired claim with no seed in common has nothing to say
+            return None
         diff, se, verdict = compare(
             [xa[s] for s in seeds] if seeds is not None else list(xa.values()),
             [xb[s] for s in seeds] if seeds is not None else list(xb.values()),

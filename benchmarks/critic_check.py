@@ -89,7 +89,11 @@ def run(name: str, steps: int, every: int, seed: int, batch: Any) -> list[dict[s
     common = dict(batch_size=256, learning_rate=3e-4)
     records: list[dict[str, float]] = []
     if kwargs is not None:
-        model = CRR("MlpPolicy", CARTPOLE, filter="binary", advantage="max", seed=seed, policy_kwargs=kwargs, **common)
+        # raw observations, as d3rlpy's critic here and as the committed results were made
+        model = CRR(
+            "MlpPolicy", CARTPOLE, filter="binary", advantage="max", seed=seed, policy_kwargs=kwargs,
+            normalize_observations=False, **common,
+        )  # fmt: skip
         done = 0
         for step in checkpoints:
             model.learn(step - done, reset_num_timesteps=done == 0)

@@ -69,7 +69,7 @@ def run(name: str, seed: int, steps: int, episodes: int) -> list[dict[str, float
         learning_rate=3e-4,
         seed=seed,
         policy_kwargs=POLICY_KWARGS,
-        **preset(preset_name),
+        **{"normalize_observations": False, **preset(preset_name)},  # raw observations, as discrete.csv was made
     )
     evaluations = [
         SnapshotEvaluation(make_eval_env("CartPole-v1", seed=seed + 1000), steps // 5, episodes, mode) for mode in modes

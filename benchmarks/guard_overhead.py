@@ -133,7 +133,10 @@ def main() -> None:
             "skip, foreach Adam (host check)": runner(CRR, dataset, batch_size, device, on_nonfinite="skip", **foreach),
         }
         print(f"batch {batch_size}: {args.rounds} rounds of {steps} steps", flush=True)
-        rates = speed.time_configs(runners, device, steps, args.rounds, args.warmup)
+        configs = [speed.Config("guard", name, "fp32", run) for name, run in runners.items()]
+        clock = time.process_time if device.type == "cpu" else time.perf_counter  # as speed.py times CPU rows
+        timed = speed.time_configs(configs, device, steps, args.rounds, args.warmup, clock)
+        rates = {config.name: timed[config.label] for config in configs}
         tables.append(table(batch_size, steps, rates))
         print(tables[-1], flush=True)
         parts = [guard_microseconds(device, batch_size) for _ in range(5)]

@@ -157,6 +157,7 @@ def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.N
         target_update_interval=10,
         seed=seed,
         policy_kwargs=policy_kwargs,
+        normalize_observations=False,  # every agent alike, as memory.csv was made (before CRR standardised by default)
         **kwargs,
     )
 

@@ -42,7 +42,7 @@ def run(dataset_path: str, name: str, steps: int, seed: int, episodes: int) -> d
         learning_rate=MAIN["learning_rate"],
         seed=seed,
         policy_kwargs=dict(net_arch=[256, 256]),
-        **kwargs,
+        **{"normalize_observations": False, **kwargs},  # raw observations, as the committed runs were made
     )
     start = time.time()
     model.learn(steps)

@@ -381,3 +381,14 @@ def test_a_regenerated_report_keeps_its_hand_written_reading(tmp_path) -> None:
     path.write_text(path.read_text() + "\n## Reading (by hand)\n\nwhat the numbers mean\n")
     write_generated(path, "# table\n\n| b |\n")
     assert path.read_text() == "# table\n\n| b |\n\n## Reading (by hand)\n\nwhat the numbers mean\n"
+
+
+def test_the_guard_overhead_benchmark_runs_and_writes_its_table(tmp_path, monkeypatch) -> None:
+    from benchmarks import guard_overhead
+
+    out = tmp_path / "guard.md"
+    argv = ["guard_overhead", "--batch-sizes", "32", "--rounds", "1", "--work", "32", "--warmup", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    guard_overhead.main()
+    text = out.read_text()
+    assert "| raise (default) |" in text and "% of the step" in text
