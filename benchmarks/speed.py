@@ -417,7 +417,8 @@ class SpeedOptions:
     What the benchmark times, and where it writes (the command line's flags, same names).
 
     :param device: ``cpu`` or ``cuda``
-    :param threads: ``torch.set_num_threads`` (CPU)
+    :param threads: ``torch.set_num_threads`` (CPU); with more than one, time with ``clock="wall"`` (process CPU time
+        adds up the threads' time, so a multi-threaded row would read slower than it runs)
     :param batch_sizes: feed-forward batches (empty: skip)
     :param recurrent_shapes: recurrent steps, ``BxL``: B windows of L steps (empty: skip)
     :param work: transitions per round: steps = max(3, work // batch)
@@ -432,7 +433,7 @@ class SpeedOptions:
     """
 
     device: str = "cpu"
-    threads: int = dataclasses.field(default_factory=lambda: os.cpu_count() or 1)
+    threads: int = 1  # the committed runs' setting; the CPU clock sums the time of all threads
     batch_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 1024])
     recurrent_shapes: list[str] = dataclasses.field(default_factory=lambda: ["128x40", "32x16"])
     work: int = 4096
@@ -477,6 +478,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     options = parse_options(argv)
     device = th.device(options.device)
     th.set_num_threads(options.threads)
+    if device.type == "cpu" and options.clock == "cpu" and options.threads > 1:
+        raise SystemExit(
+            f"--threads {options.threads} with --clock cpu: process CPU time adds up the threads' time, so the rows "
+            "would read slower than they run; use --clock wall with more than one thread."
+        )
     clock = time.process_time if device.type == "cpu" and options.clock == "cpu" else time.perf_counter
     dataset = make_dataset()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
