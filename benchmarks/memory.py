@@ -162,11 +162,12 @@ def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.N
     )
 
 
-def done_rows(path: pathlib.Path) -> set[tuple[str, str, str]]:
+def done_rows(path: pathlib.Path, steps: int) -> set[tuple[str, str, str]]:
+    """:return: the (delay, agent, seed) of the runs in the CSV trained for ``steps`` gradient steps"""
     if not path.exists():
         return set()
     with path.open() as file:
-        return {(row["delay"], row["agent"], row["seed"]) for row in csv.DictReader(file)}
+        return {(row["delay"], row["agent"], row["seed"]) for row in csv.DictReader(file) if int(row["steps"]) == steps}
 
 
 def train_and_evaluate(agent: str, delay: int, seed: int, dataset: OfflineDataset, args: argparse.Namespace) -> list[dict]:
@@ -188,7 +189,7 @@ def train_and_evaluate(agent: str, delay: int, seed: int, dataset: OfflineDatase
 def run_grid(args: argparse.Namespace) -> None:
     """Train and evaluate every (delay, seed, agent) not yet in the CSV, appending its rows as it finishes."""
     path = args.out / "memory.csv"
-    done = done_rows(path)
+    done = done_rows(path, args.steps)  # a run of another budget is not this grid's
     new_file = not path.exists()
     args.out.mkdir(parents=True, exist_ok=True)
     with path.open("a", newline="") as file:
@@ -207,7 +208,7 @@ def run_grid(args: argparse.Namespace) -> None:
 def write_table(args: argparse.Namespace) -> str:
     """``memory.md`` from the CSV: per delay, each agent's mean ± standard error over seeds, and paired differences."""
     with (args.out / "memory.csv").open() as file:
-        rows = list(csv.DictReader(file))
+        rows = [row for row in csv.DictReader(file) if int(row["steps"]) == args.steps]  # the budget the header names
     scores: dict[tuple[int, str], dict[int, float]] = {}
     for row in rows:
         scores.setdefault((int(row["delay"]), row["agent"]), {})[int(row["seed"])] = float(row["return"])
