@@ -17,6 +17,7 @@ import time
 import numpy as np
 import torch as th
 
+from benchmarks.report import write_generated
 from benchmarks.stats import format_mean_se
 from sb3_crr import CRR
 from sb3_crr.cli import CARTPOLE
@@ -135,7 +136,7 @@ def main() -> None:
                 writer.writeheader()
                 writer.writerows(rows)
             print({key: row[key] for key in ("agent", "seed", "fqe", "true_discounted", "true_return", "seconds")}, flush=True)
-    (RESULTS / "ope_check.md").write_text(report(rows, args))
+    write_generated(RESULTS / "ope_check.md", report(rows, args))  # the hand-written reading is kept
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch as th
 
+from benchmarks import report
 from benchmarks.stats import format_mean_se
 from sb3_crr import CRR
 from sb3_crr.datasets import load_dataset
@@ -145,7 +146,7 @@ def main() -> None:
     lines += ["Mean ± standard error over seeds (one torch thread per run).", ""]
     for dataset_path in args.dataset:
         lines += [*table(runs, dataset_path, command), ""]
-    pathlib.Path(args.out).write_text("\n".join(lines))
+    report.write_generated(pathlib.Path(args.out), "\n".join(lines))  # the hand-written reading is kept
     print("\n".join(lines))
 
 
