@@ -375,7 +375,10 @@ def _train_crr(spec: RunSpec, dataset: Any, snapshot: Callable, state: _Progress
         model = algorithm.load(folder / state.model, dataset=dataset, device="cpu")
     else:
         recipe = task_recipe(spec.task)  # the task's policy and encoder (camera observations), under the preset's keywords
+        policy_kwargs = {**recipe.get("policy_kwargs", {}), **kwargs.get("policy_kwargs", {})}  # the encoder stays
         kwargs = {**recipe, **kwargs, "batch_size": protocol.batch_size, "seed": spec.seed, "device": "cpu"}
+        if policy_kwargs:
+            kwargs["policy_kwargs"] = policy_kwargs
         env_kwargs = dataset.metadata.get("env_kwargs") or {}
         env = make_env(spec.env_id, **env_kwargs) if env_kwargs else spec.env_id
         model = algorithm(kwargs.pop("policy", "MlpPolicy"), env, dataset=dataset, **kwargs)
