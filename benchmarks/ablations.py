@@ -60,6 +60,9 @@ FACTORS: dict[str, dict[str, Any]] = {
     "soft_targets": dict(tau=0.005, target_update_interval=1),
     "learning_rate_1e-4": dict(learning_rate=1e-4),
     "advantage_samples_16": dict(n_action_samples=16),
+    # the binary filter against the mean of the samples' values instead of their max: it keeps about half of each
+    # minibatch for the actor (the max keeps 5-10%), the paper's "binary" rows
+    "advantage_mean": dict(advantage="mean"),
     "init_std_1": dict(policy_kwargs=dict(init_std=1.0)),
     "min_std_0.05": dict(policy_kwargs=dict(min_std=0.05)),
     "tanh_means": dict(policy_kwargs=dict(tanh_means=True)),
