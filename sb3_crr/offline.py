@@ -70,14 +70,22 @@ def normalizes_by_default(space: spaces.Space | None) -> bool:
     return isinstance(space, spaces.Box) and not is_image_space(space, check_channels=False)
 
 
-def check_normalizable(space: spaces.Space | None) -> None:
-    """:raise ValueError: for image observations, which their ``normalize_images`` scaling (/255) already scales."""
-    if isinstance(space, spaces.Box) and is_image_space(space, check_channels=False):
+def resolve_normalization(normalize_observations: bool | None, space: spaces.Space | None) -> bool:
+    """
+    :param normalize_observations: the setting (None: :func:`normalizes_by_default`)
+    :param space: the observation space
+    :return: whether to standardise observations
+    :raise ValueError: for ``True`` on image observations, which their ``normalize_images`` scaling (/255) scales
+    """
+    if normalize_observations is None:
+        return normalizes_by_default(space)
+    if normalize_observations and isinstance(space, spaces.Box) and is_image_space(space, check_channels=False):
         raise ValueError(
             f"normalize_observations=True on image observations {space.shape}: images are scaled by the policy's "
             "normalize_images (/255), and standardising them as well would scale them twice. Leave "
             "normalize_observations at None (images keep their own scaling)."
         )
+    return normalize_observations
 
 
 class OfflineAlgorithm(OffPolicyAlgorithm):
@@ -223,11 +231,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.dataset_card: dict[str, Any] | None = None  # of the dataset it learnt from, for the hub
         self.target_update_interval = target_update_interval
         self.max_grad_norm = max_grad_norm
-        if normalize_observations is None:
-            normalize_observations = normalizes_by_default(getattr(self, "observation_space", None))
-        elif normalize_observations:
-            check_normalizable(getattr(self, "observation_space", None))
-        self.normalize_observations = normalize_observations
+        self.normalize_observations = resolve_normalization(normalize_observations, getattr(self, "observation_space", None))
         self.reward_scale = reward_scale
         self.on_nonfinite = on_nonfinite
         relabel = self.replay_buffer_kwargs.get("relabel")

@@ -23,7 +23,7 @@ from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
 from sb3_crr.datasets import OfflineDataset, implied_support, load_dataset, observation_statistics
 from sb3_crr.datasets.dataset import ObsArray
-from sb3_crr.offline import check_normalizable, normalizes_by_default
+from sb3_crr.offline import resolve_normalization
 from sb3_crr.policies import DistributionalCritic
 from sb3_crr.resume import sampler_seed
 
@@ -273,11 +273,7 @@ class FQE:
         self.n_updates = 0
         self.critic = self._make_critic([256, 256] if net_arch is None else net_arch, n_atoms, v_min, v_max)
         space = self.dataset.observation_space
-        if normalize_observations is None:
-            normalize_observations = normalizes_by_default(space)
-        elif normalize_observations:
-            check_normalizable(space)
-        if normalize_observations and isinstance(space, spaces.Box):
+        if resolve_normalization(normalize_observations, space) and isinstance(space, spaces.Box):
             mean, std = observation_statistics(self.dataset)
             assert isinstance(mean, np.ndarray) and isinstance(std, np.ndarray)  # a Box's statistics are arrays
             self.critic.normalizer.set_statistics(mean, std)
