@@ -60,6 +60,8 @@ FACTORS: dict[str, dict[str, Any]] = {
     "soft_targets": dict(tau=0.005, target_update_interval=1),
     "learning_rate_1e-4": dict(learning_rate=1e-4),
     "advantage_samples_16": dict(n_action_samples=16),
+    # the TD target's mean over 4 samples of π_target at s' (their distributions mixed) instead of one sample
+    "target_samples_4": dict(n_target_samples=4),
     # the binary filter against the mean of the samples' values instead of their max: it keeps about half of each
     # minibatch for the actor (the max keeps 5-10%), the paper's "binary" rows
     "advantage_mean": dict(advantage="mean"),

@@ -71,7 +71,7 @@ _ALGORITHM_ACTING_KEYWORDS = ("acting_mode", "cwp_beta", "n_action_samples")
 class StepNoise(NamedTuple):
     """The policy draws of one train step, drawn before its forward pass from the model's own stream."""
 
-    target: MixtureDraws | None  # one action of π_target at s' for the TD target (None: nothing to draw)
+    target: MixtureDraws | None  # n_target_samples actions of π_target at s' for the TD target (None: nothing to draw)
     samples: MixtureDraws | None  # m actions of π at s for the advantage
     later: MixtureDraws | None  # m actions of π at s_{t+K} for the K-step return (k_step > 1 only)
 
@@ -112,6 +112,8 @@ class CRR(OfflineAlgorithm):
     :param beta: temperature of the exp filter
     :param max_weight: upper clip of the exp filter (20 in every public implementation)
     :param n_action_samples: m, policy samples per state for the advantage (paper: 4) and for stochastic CWP
+    :param n_target_samples: samples of π_target at s' whose distributions (values, for a scalar critic) the TD
+        target averages (1: one sample, as the paper's reference code and d3rlpy)
     :param k_step: K of appendix A.3: with ``k_step > 1`` the advantage's Q(s, a) is replaced by the K-step return
         Σ_{i<K} γ^i r_{t+i} + γ^K mean_j Q(s_{t+K}, ã_j) (an ablation that hurts; 1 is CRR proper)
     :param sequence_length: recurrent policies only: trained steps per window (default 40, the length of RL
@@ -167,7 +169,16 @@ class CRR(OfflineAlgorithm):
     optimizer_owners = ("critic", "actor")
     target_pairs = (("critic", "critic_target"), ("actor", "actor_target"))
     # what the step computes besides the base's hyperparameters: models that agree on them train as one stack
-    step_attributes = ("filter", "advantage", "beta", "max_weight", "n_action_samples", "k_step", "trains_critic")
+    step_attributes = (
+        "filter",
+        "advantage",
+        "beta",
+        "max_weight",
+        "n_action_samples",
+        "n_target_samples",
+        "k_step",
+        "trains_critic",
+    )
 
     def __init__(
         self,
@@ -182,6 +193,7 @@ class CRR(OfflineAlgorithm):
         beta: float = 1.0,
         max_weight: float = 20.0,
         n_action_samples: int = 4,
+        n_target_samples: int = 1,
         k_step: int = 1,
         sequence_length: int | None = None,
         burn_in: int | None = None,
@@ -208,8 +220,11 @@ class CRR(OfflineAlgorithm):
             raise ValueError(f"filter must be one of {losses.FILTERS}, got {filter!r}")
         if advantage not in losses.ADVANTAGES:
             raise ValueError(f"advantage must be one of {losses.ADVANTAGES}, got {advantage!r}")
-        if k_step < 1 or n_action_samples < 1:
-            raise ValueError("k_step and n_action_samples must be >= 1")
+        if k_step < 1 or n_action_samples < 1 or n_target_samples < 1:
+            raise ValueError(
+                f"k_step, n_action_samples and n_target_samples must be >= 1, got {k_step}, {n_action_samples} and "
+                f"{n_target_samples}"
+            )
         if beta <= 0 or cwp_beta <= 0:
             raise ValueError(f"beta and cwp_beta must be > 0, got {beta} and {cwp_beta}")
         if max_weight <= 0:
@@ -260,6 +275,7 @@ class CRR(OfflineAlgorithm):
         self.beta = beta
         self.max_weight = max_weight
         self.n_action_samples = n_action_samples
+        self.n_target_samples = n_target_samples
         self.k_step = k_step
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         self.compile_step = compile_step
@@ -279,6 +295,11 @@ class CRR(OfflineAlgorithm):
     def _setup_model(self) -> None:
         if isinstance(self.action_space, spaces.Discrete):  # the aliases name both families; Discrete gets its own
             self.policy_class = _DISCRETE_POLICIES.get(self.policy_class, self.policy_class)
+            if self.n_target_samples != 1:
+                raise ValueError(
+                    f"n_target_samples={self.n_target_samples}: with Discrete actions the TD target is the exact "
+                    "expectation over π_target's actions, nothing is sampled; drop it (n_target_samples=1)"
+                )
         super()._setup_model()
         self._compiled_losses: Any = None  # torch.compile of _step_losses, built at the first step with compile_step
 
@@ -403,7 +424,7 @@ class CRR(OfflineAlgorithm):
         if not self.trains_critic or self.discrete:  # Discrete: every expectation over π is exact
             return StepNoise(None, None, None)
         action_dim, m, g = self.actor.action_dim, self.n_action_samples, self._generator
-        target = MixtureDraws.draw(1, batch_size, action_dim, self.device, g)
+        target = MixtureDraws.draw(self.n_target_samples, batch_size, action_dim, self.device, g)
         samples = MixtureDraws.draw(m, batch_size, action_dim, self.device, g)
         later_size = batch_size if later_size is None else later_size
         later = MixtureDraws.draw(m, later_size, action_dim, self.device, g) if self.k_step > 1 else None
@@ -460,7 +481,7 @@ class CRR(OfflineAlgorithm):
         :param noise: the step's policy draws for the prod(S) steps in order (torch's global RNG if None)
         """
         policy, critic, shape, mask = self.policy, self.policy.critic, step.rewards.shape, step.mask
-        target = td_target(policy, step, None if noise is None else noise.target)
+        target = td_target(policy, step, None if noise is None else noise.target, self.n_target_samples)
         logits = critic.head(step.features, step.actions)  # (n_critics, *S, n_atoms)
         critic_loss = losses.ensemble_critic_loss(logits, target, mask)
 

@@ -147,19 +147,28 @@ def per_step(actions: th.Tensor, shape: tuple[int, ...] | th.Size) -> th.Tensor:
 
 
 @th.no_grad()
-def td_target(policy: CRRPolicy, step: StepInputs, draws: MixtureDraws | None = None) -> th.Tensor:
+def td_target(policy: CRRPolicy, step: StepInputs, draws: MixtureDraws | None = None, n_samples: int = 1) -> th.Tensor:
     """
-    Policy evaluation target (CRR section 3): r + γ Z_target(s', a'), a' ~ π_target(·|s'), one sample (ref code);
-    projected onto the support ``(*S, n_atoms)`` for a categorical critic, ``S`` for a scalar one.
+    Policy evaluation target (CRR section 3): r + γ Z_target(s', a'), a' ~ π_target(·|s'); one sample (ref code), or
+    the mean over ``n_samples`` of them (the mixture of their distributions for a categorical critic, the mean of
+    their values for a scalar one); projected onto the support ``(*S, n_atoms)`` for a categorical critic, ``S``
+    for a scalar one.
 
-    :param draws: the draw of a' at each of the prod(S) steps (torch's global RNG if None)
+    :param draws: the draws of a' at each of the prod(S) steps, ``n_samples`` per step (torch's global RNG if None)
+    :param n_samples: policy samples at s' per step
     """
-    critic = policy.critic
-    next_actions = policy.clip_actions(per_step(step.next_dist.sample(1, draws=draws)[0], step.rewards.shape))
-    target_logits = policy.critic_target.head(step.next_features, next_actions)  # (n_critics, *S, n_atoms)
+    critic, shape = policy.critic, step.rewards.shape
+    samples = step.next_dist.sample(n_samples, draws=draws)  # (n, prod(S), A)
+    if n_samples == 1:
+        target_logits = policy.critic_target.head(step.next_features, policy.clip_actions(per_step(samples[0], shape)))
+    else:  # (n_critics, n, *S, n_atoms): the n samples' outputs, averaged below
+        target_logits = policy.critic_target.head(step.next_features, policy.clip_actions(per_step(samples, shape)))
     if not critic.distributional:
-        return losses.scalar_td_target(policy.critic_target.values(target_logits), step.rewards, step.bootstrap)
-    return losses.categorical_td_target(th.softmax(target_logits, dim=-1), step.rewards, step.bootstrap, critic.support)
+        next_q = policy.critic_target.values(target_logits)
+        return losses.scalar_td_target(next_q if n_samples == 1 else next_q.mean(dim=1), step.rewards, step.bootstrap)
+    next_probs = th.softmax(target_logits, dim=-1)
+    next_probs = next_probs if n_samples == 1 else next_probs.mean(dim=1)
+    return losses.categorical_td_target(next_probs, step.rewards, step.bootstrap, critic.support)
 
 
 def is_recurrent(policy: Any, aliases: dict[str, Any]) -> bool:

@@ -193,3 +193,29 @@ def test_rewards_beyond_the_critic_support_warn_with_a_support_that_fits(env, da
         warnings.simplefilter("error")
         tiny(env, dataset, reward_scale=0.1, policy_kwargs=dict(v_min=0.0, v_max=10.0))
         tiny(env, dataset, policy_kwargs=dict(n_atoms=1))
+
+
+@pytest.mark.parametrize("critic", [dict(n_atoms=21, v_min=0.0, v_max=100.0), dict(n_atoms=1)])
+def test_td_target_over_several_policy_samples_is_the_mean_of_the_one_sample_targets(env, dataset, critic):
+    from sb3_crr.distributions import MixtureDraws
+    from sb3_crr.steps import td_target, transition_inputs
+
+    model = tiny(env, dataset, n_target_samples=3, policy_kwargs=critic).learn(20)
+    data = model.replay_buffer.get(th.arange(16), n_step=1)
+    step = transition_inputs(model.policy, data, model.reward_scale)
+    draws = MixtureDraws.draw(3, 16, 1, model.device, th.Generator().manual_seed(0))
+    each = [td_target(model.policy, step, MixtureDraws(draws.uniform[i : i + 1], draws.normal[i : i + 1])) for i in range(3)]
+    # the categorical projection is linear in the probabilities: projecting the mixture = mixing the projections
+    th.testing.assert_close(td_target(model.policy, step, draws, n_samples=3), th.stack(each).mean(dim=0))
+    assert not th.allclose(each[0], each[1])  # the samples differ: the mean is not one of them
+
+
+def test_n_target_samples_is_checked_saved_and_changes_training(env, dataset, tmp_path):
+    with pytest.raises(ValueError, match="n_target_samples must be >= 1, got 1, 4 and 0"):
+        tiny(env, dataset, n_target_samples=0)
+    model = tiny(env, dataset, n_target_samples=4).learn(20)
+    model.save(tmp_path / "model")
+    assert CRR.load(tmp_path / "model", env=env).n_target_samples == 4
+    one = tiny(env, dataset).learn(20)
+    vector = th.nn.utils.parameters_to_vector
+    assert not th.allclose(vector(model.policy.critic.parameters()), vector(one.policy.critic.parameters()))

@@ -136,6 +136,8 @@ def test_the_critics_target_is_the_exact_expectation_over_the_next_policy():
     q = model.policy.critic_target(obs).squeeze(-1)  # (2, B, n_actions)
     expected = rewards + discounts * (q * probs).sum(dim=-1).min(dim=0).values
     th.testing.assert_close(model.policy.critic_target.td_target(obs, probs, rewards, discounts), expected)
+    with pytest.raises(ValueError, match="exact expectation over π_target's actions, nothing is sampled"):
+        CRR("MlpPolicy", DiscreteBandit(), dataset=mostly_wrong_dataset(50), n_target_samples=2, policy_kwargs=TINY)
 
 
 def test_cwp_over_all_actions_and_over_policy_samples():

@@ -17,7 +17,13 @@ TOLERANCE = dict(rtol=1e-4, atol=1e-6)
 VARIANTS = [
     pytest.param(dict(policy_kwargs=dict(n_atoms=1, n_components=1), filter="exp", advantage="mean"), id="scalar-gaussian"),
     pytest.param(
-        dict(policy_kwargs=dict(n_atoms=11, v_max=10.0, n_critics=2), max_grad_norm=0.5, filter="exp", advantage="max"),
+        dict(
+            policy_kwargs=dict(n_atoms=11, v_max=10.0, n_critics=2),
+            max_grad_norm=0.5,
+            filter="exp",
+            advantage="max",
+            n_target_samples=3,
+        ),
         id="categorical-mixture-ensemble-clipped",
     ),
     pytest.param(dict(filter="bc"), id="bc-without-critic"),

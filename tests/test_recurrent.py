@@ -202,6 +202,7 @@ def test_save_load_gives_the_same_actions_for_the_same_observation_sequence(tmp_
         dict(burn_in=4, sequence_period=5),
         dict(max_grad_norm=1.0, tau=0.5, reward_scale=0.1, normalize_observations=True),
         dict(policy_kwargs=dict(n_atoms=1, n_critics=2)),
+        dict(n_target_samples=3),
         dict(policy_kwargs=dict(n_atoms=11, n_critics=2, shared_lstm=True, n_lstm_layers=2)),
         dict(policy_kwargs=dict(net_arch=dict(pi=[8], qf=[16, 16]), critic_layer_norm=True)),
     ],
