@@ -24,7 +24,7 @@ VARIANTS = [
             advantage="max",
             n_target_samples=3,
         ),
-        id="categorical-mixture-ensemble-clipped",
+        id="categorical-mixture-ensemble-clipped-target-samples",
     ),
     pytest.param(dict(filter="bc"), id="bc-without-critic"),
     pytest.param(dict(k_step=3, policy_kwargs=dict(n_atoms=1), normalize_observations=True), id="kstep-normalized"),
