@@ -58,6 +58,8 @@ FACTORS: dict[str, dict[str, Any]] = {
     "scalar_critic": dict(policy_kwargs=dict(n_atoms=1)),
     "one_gaussian_scalar_critic": dict(policy_kwargs=dict(n_components=1, n_atoms=1)),
     "soft_targets": dict(tau=0.005, target_update_interval=1),
+    # hard target copies twice as often: 200 rounds of policy evaluation in 10,000 steps instead of 100
+    "target_interval_50": dict(target_update_interval=50),
     "learning_rate_1e-4": dict(learning_rate=1e-4),
     "advantage_samples_16": dict(n_action_samples=16),
     # the TD target's mean over 4 samples of π_target at s' (their distributions mixed) instead of one sample
