@@ -159,10 +159,9 @@ def td_target(policy: CRRPolicy, step: StepInputs, draws: MixtureDraws | None = 
     """
     critic, shape = policy.critic, step.rewards.shape
     samples = step.next_dist.sample(n_samples, draws=draws)  # (n, prod(S), A)
-    if n_samples == 1:
-        target_logits = policy.critic_target.head(step.next_features, policy.clip_actions(per_step(samples[0], shape)))
-    else:  # (n_critics, n, *S, n_atoms): the n samples' outputs, averaged below
-        target_logits = policy.critic_target.head(step.next_features, policy.clip_actions(per_step(samples, shape)))
+    # one sample: (n_critics, *S, n_atoms) outputs; several: (n_critics, n, *S, n_atoms), averaged over n below
+    actions = samples[0] if n_samples == 1 else samples
+    target_logits = policy.critic_target.head(step.next_features, policy.clip_actions(per_step(actions, shape)))
     if not critic.distributional:
         next_q = policy.critic_target.values(target_logits)
         return losses.scalar_td_target(next_q if n_samples == 1 else next_q.mean(dim=1), step.rewards, step.bootstrap)
