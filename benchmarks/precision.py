@@ -32,6 +32,7 @@ from benchmarks.paper_tables import TASKS
 from benchmarks.report import write_generated
 from benchmarks.speed import machine
 from benchmarks.stats import format_mean_se
+from sb3_crr import precision as precision_support
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -172,6 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=pathlib.Path, default=RUNS)
     parser.add_argument("--out", type=pathlib.Path, default=RESULTS)
     args = parser.parse_args(argv)
+    for precision in args.precisions:
+        reason = precision_support.unsupported_reason(precision_support.check_precision(precision), th.device("cpu"))
+        if reason is not None:  # the model would warn and train in fp32: the comparison would be fp32 with itself
+            raise SystemExit(f"--precisions {precision}: {reason}; run this study where the hardware has the units.")
     th.set_num_threads(1)
     done = {(r["task"], r["precision"], r["seed"], r["steps"]) for r in _load(args.runs)}
     for task in args.tasks:

@@ -27,6 +27,11 @@ transitions/s:
   ends, the targets unrolled one step further;
 - ``plain recurrent``: ``benchmarks.reference_crr``'s recurrent loop doing the same work.
 
+Precisions this hardware has no units for (bf16 and bf16-matmul on a CPU without AMX or AVX512-BF16, bf16 on a GPU
+without bfloat16 units) are not run: their sb3_crr rows would train in fp32 under the precision's label, and the plain loop's
+autocast would emulate bfloat16 (on an AVX2 CPU, one thread, a 256x256 bfloat16 product at batch 256 took 4-26 ms
+against 0.4 ms in float32); the run's header names them and the targets that need them read "not run".
+
 Configurations are timed in interleaved rounds (the order rotates each round) so that load from other processes hits
 all of them alike; the tables give medians over the rounds, and every ratio is a ratio of medians from the same run.
 On CPU the clock is the process's CPU time (``--clock cpu``): with one torch thread it counts the work done and not
@@ -43,6 +48,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import math
 import os
 import platform
 import shlex
@@ -61,6 +67,7 @@ from stable_baselines3.common.logger import configure
 
 from benchmarks import reference_crr
 from sb3_crr import CRR, OfflineDataset, OfflineReplayBuffer
+from sb3_crr import precision as precision_support
 from sb3_crr.multirun import train_many
 
 HERE = Path(__file__).resolve().parent
@@ -267,12 +274,23 @@ def memory_rows(dataset: OfflineDataset) -> list[tuple[str, int, float]]:
 
 
 # ---------------------------------------------------------------------- the configurations
+def skipped_precisions(device: th.device) -> dict[str, str]:
+    """:return: the precisions of the table that this hardware lacks units for, with why (their rows are not run)"""
+    candidates = ("bf16", "fp16") if device.type == "cuda" else ("bf16", "bf16-matmul")
+    reasons = {precision: precision_support.unsupported_reason(precision, device) for precision in candidates}
+    return {precision: reason for precision, reason in reasons.items() if reason is not None}
+
+
 def make_configs(dataset: OfflineDataset, batch_size: int, device: th.device, args: SpeedOptions) -> list[Config]:
-    precisions = ("fp32", "bf16")
+    # a precision this hardware lacks would train in fp32 under its label (sb3_crr) or emulated, many times slower
+    # (the plain loop's autocast): its rows are left out, and the run's header says so
+    skipped = skipped_precisions(device)
+    precisions = tuple(p for p in ("fp32", "bf16") if p not in skipped)
     # fp16 (with its gradient scaler) is for CUDA; plain and side-by-side runs stay fp32/bf16
-    model_precisions = (*precisions, "fp16") if device.type == "cuda" else precisions
+    model_precisions = (*precisions, "fp16") if device.type == "cuda" and "fp16" not in skipped else precisions
     # bf16-matmul (float32 tensors, oneDNN's products in bfloat16) is for CPUs: like-for-like and compiled rows
-    step_precisions = (*model_precisions, "bf16-matmul") if device.type == "cpu" else model_precisions
+    cpu_matmul = device.type == "cpu" and "bf16-matmul" not in skipped
+    step_precisions = (*model_precisions, "bf16-matmul") if cpu_matmul else model_precisions
     configs = []
     for precision in step_precisions:
         configs.append(
@@ -307,7 +325,7 @@ def make_configs(dataset: OfflineDataset, batch_size: int, device: th.device, ar
             configs.append(Config("K runs", "sb3_crr", precision, runner, runs=runs))
     if args.compile:
         mode = "reduce-overhead" if device.type == "cuda" else True
-        for precision in (*precisions, "bf16-matmul") if device.type == "cpu" else precisions:
+        for precision in (*precisions, "bf16-matmul") if cpu_matmul else precisions:
             runner = sb3_crr_runner(dataset, batch_size, device, LIKE_FOR_LIKE, precision=precision, compile_step=mode)
             configs.append(Config("compiled", f"sb3_crr compile_step={mode!r}", precision, runner))
     return configs
@@ -390,7 +408,8 @@ def format_targets(tables: dict[int, tuple[list[Config], dict[str, list[float]]]
             return med.get(label, float("nan")) * runs
 
         step_precisions = ("fp32", "bf16", "fp16") if cuda else ("fp32", "bf16", "bf16-matmul")
-        best = max(rate("like-for-like", "sb3_crr", p) for p in step_precisions)
+        measured = [r for r in (rate("like-for-like", "sb3_crr", p) for p in step_precisions) if not math.isnan(r)]
+        best = max(measured, default=math.nan)
         compiled = [med[label] for label in med if label.startswith("compiled: ")]
         d3rlpy = rate("like-for-like", "d3rlpy", "fp32")
         entries = {
@@ -406,7 +425,7 @@ def format_targets(tables: dict[int, tuple[list[Config], dict[str, list[float]]]
             "BC / CRR step, bf16 >= 1.8x": rate("bc", "sb3_crr bc", "bf16") / rate("like-for-like", "sb3_crr", "bf16"),
         }
         for name, value in entries.items():
-            rows.setdefault(name, []).append(f"{value:.2f}x")
+            rows.setdefault(name, []).append("not run" if math.isnan(value) else f"{value:.2f}x")
     lines += [f"| {name} | " + " | ".join(values) + " |" for name, values in rows.items()]
     return "\n".join(lines) + "\n"
 
@@ -499,6 +518,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "",
         f"- machine: {machine()}; device {device}{threads}; 1-minute load average at start {load:.2f}",
         f"- torch {th.__version__}, d3rlpy {d3_version}, Python {platform.python_version()}; clock: {clock_name}",
+        *[f"- {precision} rows not run: {reason}" for precision, reason in skipped_precisions(device).items()],
         f"- median steps/s over {options.rounds} interleaved rounds (min-max in brackets); a K-runs step is K model-steps;",
         "  `vs`: this row's model-steps/s over the named row's",
         "",

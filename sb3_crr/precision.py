@@ -51,7 +51,8 @@ def cpu_has_bf16_units() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def _unsupported_reason(precision: str, device: th.device) -> str | None:
+def unsupported_reason(precision: str, device: th.device) -> str | None:
+    """:return: why this hardware cannot train in ``precision`` (one of :data:`PRECISIONS`), or None where it can"""
     if precision == "fp32":
         return None
     if device.type == "cuda":
@@ -77,7 +78,7 @@ def autocast_dtype(precision: str, device: th.device) -> th.dtype | None:
         another one that this hardware does not support)
     """
     check_precision(precision)
-    reason = _unsupported_reason(precision, device)
+    reason = unsupported_reason(precision, device)
     if reason is not None:
         warnings.warn(f"precision={precision!r} is not used: {reason}; training in fp32.", stacklevel=3)
         return None
@@ -89,7 +90,7 @@ def matmul_math(precision: str, device: th.device) -> str | None:
     :return: the ``fp32_precision`` oneDNN's float32 matrix products take in the train step (``"bf16"`` for a
         supported ``"bf16-matmul"``), or None to leave torch's setting as it is (no warning: ``autocast_dtype`` warns)
     """
-    if precision != "bf16-matmul" or _unsupported_reason(precision, device) is not None:
+    if precision != "bf16-matmul" or unsupported_reason(precision, device) is not None:
         return None
     return "bf16"
 
