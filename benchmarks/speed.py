@@ -9,7 +9,11 @@ copy every 100 steps:
   advantage mean. ``sb3_crr`` in fp32, bf16 and (CPU) bf16-matmul (``precision=``); ``d3rlpy``: d3rlpy's CRR with
   its default networks and our batch size, timed on its ``update`` calls with batches sampled beforehand
   (``d3rlpy+sample`` adds its own sampling, as its ``fit`` does); ``plain``: ``benchmarks.reference_crr``, the
-  paper's CRR in plain PyTorch, doing the same work, in fp32 and under bf16 autocast;
+  paper's CRR in plain PyTorch, doing the same work, in fp32 and under bf16 autocast; ``sb3_crr products alone``:
+  the matrix products of one ``sb3_crr`` step (forward and backward, as torch's profiler records them) replayed on
+  their own, on random tensors of the same shapes, strides and dtypes, in each precision: a speed that no
+  implementation doing this step's arithmetic in that precision can pass on this hardware (the targets' table sets
+  it against d3rlpy's ``update``: the most any like-for-like ratio can reach);
 - ``paper heads``: the paper's heads (5 mixture components, 21 atoms) on 256x256 networks;
 - ``paper networks``: the paper's heads on its LayerNorm residual networks (``net_arch="paper"``, figure 3);
 - ``bc``: ``filter="bc"`` on the like-for-like networks (its step skips the critic);
@@ -187,6 +191,59 @@ def stacked_runner(dataset: OfflineDataset, batch_size: int, device: th.device, 
     return run
 
 
+# ---------------------------------------------------------------------- the matrix products alone
+_PRODUCTS: dict[str, Callable[..., th.Tensor]] = {
+    "aten::mm": th.mm,
+    "aten::addmm": th.addmm,
+    "aten::bmm": th.bmm,
+    "aten::baddbmm": th.baddbmm,
+}
+_PROFILER_DTYPES = {"float": th.float32, "c10::BFloat16": th.bfloat16, "c10::Half": th.float16, "double": th.float64}
+
+
+def step_products(model: CRR, batch_size: int) -> list[tuple[Callable[..., th.Tensor], list[th.Tensor]]]:
+    """
+    The matrix products of one train step of ``model`` (forward and backward) as torch's profiler records them: each
+    product's function with random tensors of its inputs' shapes, strides and dtypes, on the model's device.
+    """
+    model.train(gradient_steps=1, batch_size=batch_size)  # the first step may differ (lazy state)
+    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU], record_shapes=True) as profile:
+        model.train(gradient_steps=1, batch_size=batch_size)
+    products = []
+    for event in profile.events():
+        if event.name not in _PRODUCTS:
+            continue
+        inputs = zip(event.input_shapes, event.structured_input_strides, event.input_dtypes)
+        tensors = [
+            th.empty_strided(shape, strides, dtype=_PROFILER_DTYPES[dtype], device=model.device).normal_()
+            for shape, strides, dtype in inputs
+            if dtype in _PROFILER_DTYPES
+        ]
+        products.append((_PRODUCTS[event.name], tensors))
+    if not products:
+        raise RuntimeError("the profiler recorded no matrix product in the train step")
+    return products
+
+
+def products_runner(dataset: OfflineDataset, batch_size: int, device: th.device, precision: str) -> Runner:
+    """
+    The matrix products of one like-for-like sb3_crr step in ``precision``, replayed alone (nothing between them: no
+    element-wise work, losses, optimiser or sampling): what any implementation doing the step's arithmetic in this
+    precision on this hardware cannot beat.
+    """
+    model = make_crr(dataset, batch_size, device, LIKE_FOR_LIKE, precision=precision)
+    products = step_products(model, batch_size)
+    math_setting = precision_support.matmul_math(precision, device)
+
+    def run(n: int) -> None:
+        with th.no_grad(), precision_support.fp32_matmul_math(math_setting):
+            for _ in range(n):
+                for product, tensors in products:
+                    product(*tensors)
+
+    return run
+
+
 # ---------------------------------------------------------------------- d3rlpy
 def d3rlpy_runners(dataset: OfflineDataset, batch_size: int, device: th.device) -> tuple[Runner, Runner]:
     """d3rlpy's CRR (defaults but ``batch_size``); its ``update`` on pre-sampled batches, and sampling + update."""
@@ -301,6 +358,9 @@ def make_configs(dataset: OfflineDataset, batch_size: int, device: th.device, ar
                 sb3_crr_runner(dataset, batch_size, device, LIKE_FOR_LIKE, precision=precision),
             )
         )
+    for precision in step_precisions:
+        runner = products_runner(dataset, batch_size, device, precision)
+        configs.append(Config("like-for-like", "sb3_crr products alone", precision, runner))
     if not args.no_d3rlpy:
         update_only, sample_and_update = d3rlpy_runners(dataset, batch_size, device)
         configs += [
@@ -412,8 +472,11 @@ def format_targets(tables: dict[int, tuple[list[Config], dict[str, list[float]]]
         best = max(measured, default=math.nan)
         compiled = [med[label] for label in med if label.startswith("compiled: ")]
         d3rlpy = rate("like-for-like", "d3rlpy", "fp32")
+        products = [rate("like-for-like", "sb3_crr products alone", p) for p in step_precisions]
+        bound = max((r for r in products if not math.isnan(r)), default=math.nan)
         entries = {
             "like-for-like sb3_crr (best precision) / d3rlpy update >= 3x": best / d3rlpy,
+            "the bound on it: sb3_crr's matrix products alone (best precision) / d3rlpy update": bound / d3rlpy,
             "the same with compile_step (best precision)": max(compiled, default=float("nan")) / d3rlpy,
             "paper networks bf16 / fp32 >= 3x": rate("paper networks", "sb3_crr", "bf16")
             / rate("paper networks", "sb3_crr", "fp32"),

@@ -30,3 +30,19 @@ def test_rows_of_a_precision_the_cpu_lacks_are_left_out_and_named(bf16_units: bo
     assert ("not run" in bf16_row) != bf16_units
     like_for_like = next(line for line in targets.splitlines() if line.startswith("| like-for-like sb3_crr"))
     assert "not run" in like_for_like  # d3rlpy was not run: no ratio to it
+
+
+@pytest.mark.parametrize("precision_name", ["fp32", "bf16"])
+def test_the_products_alone_are_those_of_the_step_and_run(precision_name: str, monkeypatch) -> None:
+    monkeypatch.setattr(precision, "cpu_has_bf16_units", lambda: True)  # bf16 runs emulated where units lack: tiny
+    dataset = speed.make_dataset(n_episodes=2, length=20)
+    model = speed.make_crr(dataset, 8, th.device("cpu"), speed.LIKE_FOR_LIKE, precision=precision_name)
+    products = speed.step_products(model, 8)
+    # the forward products of the step (critic on the data, on the m samples, the target critic, the actor and the
+    # target actor) and the backward ones: dozens, none of them empty
+    assert len(products) >= 20
+    batched_rows = {tensors[1].shape[0] for function, tensors in products if function is th.addmm}
+    assert 8 in batched_rows and 8 * speed.N_SAMPLES in batched_rows  # the batch, and the m samples in one call
+    dtype = th.bfloat16 if precision_name == "bf16" else th.float32  # autocast: every product in bfloat16
+    assert all(tensor.dtype == dtype for _, tensors in products for tensor in tensors)
+    speed.products_runner(dataset, 8, th.device("cpu"), precision_name)(2)
