@@ -39,7 +39,7 @@ def test_the_products_alone_are_those_of_the_step_and_run(precision_name: str, m
     model = speed.make_crr(dataset, 8, th.device("cpu"), speed.LIKE_FOR_LIKE, precision=precision_name)
     products = speed.step_products(model, 8)
     # the forward products of the step (critic on the data, on the m samples, the target critic, the actor and the
-    # target actor) and the backward ones: dozens, none of them empty
+    # target actor) and the backward ones: dozens
     assert len(products) >= 20
     batched_rows = {tensors[1].shape[0] for function, tensors in products if function is th.addmm}
     assert 8 in batched_rows and 8 * speed.N_SAMPLES in batched_rows  # the batch, and the m samples in one call
