@@ -468,14 +468,17 @@ def format_targets(tables: dict[int, tuple[list[Config], dict[str, list[float]]]
             return med.get(label, float("nan")) * runs
 
         step_precisions = ("fp32", "bf16", "fp16") if cuda else ("fp32", "bf16", "bf16-matmul")
-        measured = [r for r in (rate("like-for-like", "sb3_crr", p) for p in step_precisions) if not math.isnan(r)]
-        best = max(measured, default=math.nan)
+
+        def best(name: str, precisions: tuple = step_precisions) -> float:
+            """The like-for-like row ``name`` in its fastest precision that ran (nan if none did)."""
+            ran = [r for r in (rate("like-for-like", name, p) for p in precisions) if not math.isnan(r)]
+            return max(ran, default=math.nan)
+
         compiled = [med[label] for label in med if label.startswith("compiled: ")]
         d3rlpy = rate("like-for-like", "d3rlpy", "fp32")
-        products = [rate("like-for-like", "sb3_crr products alone", p) for p in step_precisions]
-        bound = max((r for r in products if not math.isnan(r)), default=math.nan)
+        bound = best("sb3_crr products alone")
         entries = {
-            "like-for-like sb3_crr (best precision) / d3rlpy update >= 3x": best / d3rlpy,
+            "like-for-like sb3_crr (best precision) / d3rlpy update >= 3x": best("sb3_crr") / d3rlpy,
             "the bound on it: sb3_crr's matrix products alone (best precision) / d3rlpy update": bound / d3rlpy,
             "the same with compile_step (best precision)": max(compiled, default=float("nan")) / d3rlpy,
             "paper networks bf16 / fp32 >= 3x": rate("paper networks", "sb3_crr", "bf16")
