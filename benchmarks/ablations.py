@@ -75,6 +75,13 @@ FACTORS: dict[str, dict[str, Any]] = {
     # the base's [0, 100] narrowed to what small rewards imply (cheetah-run's data: r_max 0.37, r_max / (1 - γ) = 37;
     # its largest discounted return-to-go is 26.6), 21 atoms either way: 2.5 times the resolution
     "support_0_40": dict(policy_kwargs=dict(v_max=40.0)),
+    # [0, 100] narrowed to r_max / (1 - γ) of the benchmark's cheetah-run data (r_max 0.3704) and of the fish-swim
+    # data `collect` made on the AMD EPYC of ablations/reward_sized_support/ (r_max 0.4797)
+    "support_0_37": dict(policy_kwargs=dict(v_max=37.03723549842831)),
+    "support_0_48": dict(policy_kwargs=dict(v_max=47.97025918960567)),
+    # the untrained critic predicts the value of the dataset's mean reward (mean(r) / (1 - γ)) instead of about
+    # its support's middle (50 on [0, 100])
+    "critic_init_dataset": dict(policy_kwargs=dict(critic_init_value="dataset")),
     # Acme's LayerNormMLP torso on the critic (LayerNorm and tanh after its first layer)
     "critic_layer_norm": dict(policy_kwargs=dict(critic_layer_norm=True)),
     # two critics, the TD target from their minimum

@@ -40,15 +40,19 @@ from sb3_crr.datasets import (
     OfflineDataset,
     check_reward_support,
     embedded_dataset_path,
+    implied_support,
     load_dataset,
     load_embedded,
+    mean_reward_value,
     observation_statistics,
+    support_holds,
 )
 from sb3_crr.datasets.card import dataset_card
 from sb3_crr.datasets.mapped import file_region
 from sb3_crr.divergence import NONFINITE_ACTIONS, DivergenceError, NonFiniteGuard, describe_values
 from sb3_crr.envs import env_for_dataset, make_env
 from sb3_crr.policies import MultiInputLstmPolicy, MultiInputPolicy
+from sb3_crr.policies.base import PAPER_SUPPORT
 from sb3_crr.precision import autocast, autocast_dtype, check_precision, fp32_matmul_math, full_precision, matmul_math
 from sb3_crr.resume import capture_rng_states, restore_global_rng_states, restore_sampler_state, sampler_seed
 
@@ -247,6 +251,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
+        dataset = None if self.dataset is None else self._prepare_dataset(self.dataset)
+        if dataset is not None:
+            self._size_critic_support(dataset)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
         self.policy = self.policy.to(self.device)
         self._stats_sum = th.zeros(len(self.stat_names), device=self.device)
@@ -267,8 +274,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self._step_finite: th.Tensor | None = None
         self._parameters: dict[int, list[th.nn.Parameter]] = {}  # of each optimised network, by id
         self.replay_buffer = None
-        if self.dataset is not None:
-            self._build_buffer(self.dataset)
+        if dataset is not None:
+            self._build_buffer(dataset, source=self.dataset)
         if self.normalize_observations and self.replay_buffer is not None:
             self._set_observation_statistics()
 
@@ -295,14 +302,44 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         Learn from ``dataset`` (anything ``load_dataset`` reads) from now on, e.g. after ``load(path)``.
         Observation statistics already in the model are kept.
         """
-        self._build_buffer(dataset)
+        self._build_buffer(self._prepare_dataset(dataset), source=dataset)
         if self.normalize_observations and not self._has_observation_statistics():
             self._set_observation_statistics()
 
-    def _build_buffer(self, dataset: Any) -> None:
+    def _prepare_dataset(self, dataset: Any) -> OfflineDataset:
+        """:return: ``dataset`` loaded, its images in the model's layout, checked against the model's spaces"""
         assert self.observation_space is not None and self.action_space is not None
-        source, dataset = dataset, _channels_first(load_dataset(dataset), self.observation_space)
+        dataset = _channels_first(load_dataset(dataset), self.observation_space)
         dataset.check_spaces(self.observation_space, self.action_space)
+        return dataset
+
+    def _size_critic_support(self, dataset: OfflineDataset) -> None:
+        """
+        The ends of a categorical critic's support that ``policy_kwargs`` leaves unset (``v_min`` or ``v_max`` None,
+        the default of CRR's policies): the paper's [0, 100] where it holds the values the dataset's rewards imply,
+        in the critic's units (``implied_support`` times ``reward_scale``: ``[min(0, r_min), max(0, r_max)] / (1 - γ)``),
+        and those values' range where it does not (rewards below 0 or above 1 at γ = 0.99), written into
+        ``policy_kwargs``, which the model saves. (Narrowing [0, 100] to small rewards did not raise returns on the
+        benchmark's tasks: ``benchmarks/results/ablations/reward_sized_support/``.)
+        """
+        if not getattr(self.policy_class, "support_from_rewards", False):
+            return
+        if self.policy_kwargs.get("critic_init_value") == "dataset":
+            self.policy_kwargs["critic_init_value"] = mean_reward_value(dataset, self.gamma) * self.reward_scale
+        unset = [key for key in ("v_min", "v_max") if self.policy_kwargs.get(key) is None]
+        if not unset:
+            return
+        need_min, need_max = (value * self.reward_scale for value in implied_support(dataset, self.gamma))
+        fits = support_holds(PAPER_SUPPORT[0], PAPER_SUPPORT[1], need_min, need_max)
+        for key, paper, implied in zip(("v_min", "v_max"), PAPER_SUPPORT, (need_min, need_max), strict=True):
+            if key in unset:
+                self.policy_kwargs[key] = paper if fits else implied
+
+    def _build_buffer(self, dataset: OfflineDataset, source: Any) -> None:
+        """
+        :param dataset: the dataset, prepared (``_prepare_dataset``)
+        :param source: what it was loaded from (for its card)
+        """
         self._check_dataset(dataset)
         options = getattr(self, "replay_buffer_kwargs", None) or {}  # a loaded model gets them as load()'s keywords
         if self.relabelled_with is not None and options.get("relabel") is None:

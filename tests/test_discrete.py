@@ -113,6 +113,14 @@ def test_crr_trains_on_a_cartpole_dataset_from_the_env_id_and_acts_in_every_mode
     assert DISCRETE_ACTING_MODES.keys() == ACTING_MODES.keys()
 
 
+def test_the_critic_support_over_all_actions_is_sized_to_rewards_below_0():
+    dataset = mostly_wrong_dataset(200)  # one-step episodes, all terminated: values are the rewards themselves
+    dataset.rewards[:] -= 1.0  # in [-1, 0]: outside the paper's [0, 100]
+    model = CRR("MlpPolicy", DiscreteBandit(), dataset=dataset, batch_size=32, seed=0, policy_kwargs=dict(net_arch=[32]))
+    assert isinstance(model.policy, DiscreteCRRPolicy)
+    assert model.policy.critic.support[[0, -1]].tolist() == [-1.0, 0.0]
+
+
 def test_the_max_advantage_keeps_exactly_the_greedy_actions_and_the_mean_is_exact():
     q_all = th.tensor([[1.0, 3.0, 2.0], [0.5, 0.5, 0.0]])
     probs = th.tensor([[0.2, 0.3, 0.5], [0.5, 0.25, 0.25]])

@@ -4,7 +4,18 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
+
 from sb3_crr.datasets.dataset import OfflineDataset
+
+
+def support_holds(v_min: float, v_max: float, need_min: float, need_max: float) -> bool:
+    """
+    :return: whether the support ``[v_min, v_max]`` holds ``[need_min, need_max]``, up to float32 rounding (a
+        support sized to exactly those ends is stored in float32)
+    """
+    slack = 1e-6 * max(1.0, abs(need_min), abs(need_max))
+    return v_min <= need_min + slack and v_max >= need_max - slack
 
 
 def implied_support(dataset: OfflineDataset, gamma: float) -> tuple[float, float]:
@@ -17,13 +28,29 @@ def implied_support(dataset: OfflineDataset, gamma: float) -> tuple[float, float
     :param gamma: discount factor, ``0 <= gamma < 1``
     :return: ``(v_min, v_max)`` that covers every discounted return
     """
+    r_min, r_max = float(dataset.rewards.min()), float(dataset.rewards.max())
+    horizon = _horizon(dataset, gamma)
+    return min(0.0, r_min) * horizon, max(0.0, r_max) * horizon
+
+
+def mean_reward_value(dataset: OfflineDataset, gamma: float) -> float:
+    """
+    The value of earning the dataset's mean reward at every step: ``mean(r)`` times the horizon factor of
+    :func:`implied_support`; about the behaviour's average value, a prior for an untrained critic.
+
+    :param dataset: the dataset
+    :param gamma: discount factor, ``0 <= gamma < 1``
+    """
+    return float(dataset.rewards.mean(dtype=np.float64)) * _horizon(dataset, gamma)
+
+
+def _horizon(dataset: OfflineDataset, gamma: float) -> float:
+    """``1 / (1 - γ)``, or ``(1 - γ^T) / (1 - γ)`` over the longest episode when every episode terminates."""
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma: {gamma} must lie in [0, 1) for a bounded value support.")
-    r_min, r_max = float(dataset.rewards.min()), float(dataset.rewards.max())
-    horizon = 1.0 / (1.0 - gamma)
     if dataset.episode_terminated.all():
-        horizon = (1.0 - gamma ** int(dataset.episode_lengths.max())) / (1.0 - gamma)
-    return min(0.0, r_min) * horizon, max(0.0, r_max) * horizon
+        return (1.0 - gamma ** int(dataset.episode_lengths.max())) / (1.0 - gamma)
+    return 1.0 / (1.0 - gamma)
 
 
 def check_reward_support(dataset: OfflineDataset, gamma: float, v_min: float, v_max: float) -> bool:
@@ -38,7 +65,7 @@ def check_reward_support(dataset: OfflineDataset, gamma: float, v_min: float, v_
     :return: ``True`` when the support fits
     """
     need_min, need_max = implied_support(dataset, gamma)
-    if v_min <= need_min and v_max >= need_max:
+    if support_holds(v_min, v_max, need_min, need_max):
         return True
     r_min, r_max = float(dataset.rewards.min()), float(dataset.rewards.max())
     warnings.warn(

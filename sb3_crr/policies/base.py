@@ -19,6 +19,15 @@ from torch import nn
 
 NetArch = list[int] | str | dict[str, list[int] | str]
 
+#: The paper's support of the categorical critic (A.4.2: 21 atoms on [0, 100]): a policy's ``v_min`` and ``v_max``
+#: when it is built with them unset and no dataset sized them (``OfflinePolicy.support_from_rewards``).
+PAPER_SUPPORT = (0.0, 100.0)
+
+
+def critic_support(v_min: float | None, v_max: float | None) -> tuple[float, float]:
+    """:return: ``(v_min, v_max)``, each of :data:`PAPER_SUPPORT` where not given"""
+    return PAPER_SUPPORT[0] if v_min is None else float(v_min), PAPER_SUPPORT[1] if v_max is None else float(v_max)
+
 
 class ObservationNormalizer(nn.Module):
     """``(obs - mean) / std`` with statistics computed from the dataset; identity until they are set."""
@@ -94,6 +103,9 @@ class OfflinePolicy(BasePolicy):
     acting_modes: ClassVar[tuple[str, ...]] = ("deterministic",)
     #: the mode of ``predict(deterministic=False)``
     sampling_mode: ClassVar[str] = "deterministic"
+    #: whether the policy takes a categorical critic's ``v_min`` and ``v_max`` that, left None, the algorithm sizes
+    #: to the dataset's rewards before building it (``OfflineAlgorithm``)
+    support_from_rewards: ClassVar[bool] = False
 
     def __init__(
         self,

@@ -19,7 +19,7 @@ from sb3_crr import losses
 from sb3_crr.acting import ACTING_MODES, choose_discrete_actions
 from sb3_crr.distributions import Categorical
 from sb3_crr.networks import make_body
-from sb3_crr.policies.base import NetArch, NormalizedModel, OfflinePolicy
+from sb3_crr.policies.base import PAPER_SUPPORT, NetArch, NormalizedModel, OfflinePolicy, critic_support
 
 
 class CategoricalActor(NormalizedModel):
@@ -70,8 +70,8 @@ class DiscreteCritic(NormalizedModel):
         net_arch: list[int] | str,
         activation_fn: type[nn.Module] = nn.ReLU,
         n_atoms: int = 21,
-        v_min: float = 0.0,
-        v_max: float = 100.0,
+        v_min: float = PAPER_SUPPORT[0],
+        v_max: float = PAPER_SUPPORT[1],
         n_critics: int = 1,
         normalize_images: bool = True,
     ) -> None:
@@ -140,8 +140,9 @@ class DiscreteCRRPolicy(OfflinePolicy):
         ``dict(pi=[...], qf=[...])``, or ``"paper"``
     :param activation_fn: activation of the MLPs
     :param n_atoms: atoms of each action's categorical critic (1: a scalar critic)
-    :param v_min: lowest atom
-    :param v_max: highest atom
+    :param v_min: lowest atom; None (the default): the paper's 0, unless the paper's [0, 100] cannot hold the values
+        the dataset's rewards imply (``sb3_crr.datasets.implied_support``), which the algorithm then sizes it to
+    :param v_max: highest atom; None (the default): the paper's 100, or sized the same way
     :param n_critics: critics in the ensemble
     :param acting_mode: how ``predict(deterministic=True)`` acts (``predict(deterministic=False)`` samples π)
     :param cwp_beta: temperature of CWP's softmax over Q
@@ -156,6 +157,7 @@ class DiscreteCRRPolicy(OfflinePolicy):
     trained_networks = ("actor", "critic")
     acting_modes: ClassVar[tuple[str, ...]] = tuple(ACTING_MODES)
     sampling_mode = "stochastic"
+    support_from_rewards = True
     actor: CategoricalActor
     critic: DiscreteCritic
     actor_target: CategoricalActor
@@ -169,8 +171,8 @@ class DiscreteCRRPolicy(OfflinePolicy):
         net_arch: NetArch | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         n_atoms: int = 21,
-        v_min: float = 0.0,
-        v_max: float = 100.0,
+        v_min: float | None = None,
+        v_max: float | None = None,
         n_critics: int = 1,
         acting_mode: str = "deterministic",
         cwp_beta: float = 1.0,
@@ -196,6 +198,7 @@ class DiscreteCRRPolicy(OfflinePolicy):
             optimizer_class,
             optimizer_kwargs,
         )
+        v_min, v_max = critic_support(v_min, v_max)
         self.critic_kwargs = dict(n_atoms=n_atoms, v_min=v_min, v_max=v_max, n_critics=n_critics)
         self.cwp_beta = cwp_beta
         self.n_action_samples = n_action_samples

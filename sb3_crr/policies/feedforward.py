@@ -21,7 +21,7 @@ from sb3_crr import losses
 from sb3_crr.acting import ACTING_MODES, choose_actions
 from sb3_crr.distributions import GaussianMixture
 from sb3_crr.networks import PAPER, make_body
-from sb3_crr.policies.base import NetArch, NormalizedModel, OfflinePolicy
+from sb3_crr.policies.base import PAPER_SUPPORT, NetArch, NormalizedModel, OfflinePolicy, critic_support
 
 
 class MixtureActor(NormalizedModel):
@@ -101,6 +101,32 @@ class MixtureActor(NormalizedModel):
         return GaussianMixture(logits, means, stds)
 
 
+def init_output_bias(output: nn.Linear, value: float, support: th.Tensor, floor: float = 0.01) -> None:
+    """
+    Set a critic's output bias so that, before training, it predicts ``value`` (up to its weights' small noise): a
+    scalar critic's bias is ``value``; a categorical critic's are the log-probabilities of ``value`` split between
+    its two neighbouring atoms (clamped to the support), mixed with ``floor`` of a uniform distribution. A critic
+    that starts near the values of the data needs fewer rounds of policy evaluation (target copies) to reach them
+    than one that starts at its support's middle. Draws no random numbers.
+
+    :param output: the critic's output layer, ``n_atoms`` outputs (or ``n_actions * n_atoms``, one block per action)
+    :param value: the value to predict
+    :param support: ``(n_atoms,)`` the atoms (one zero for a scalar critic)
+    :param floor: the share of a uniform distribution in a categorical critic's initial probabilities
+    """
+    n_atoms = support.shape[0]
+    with th.no_grad():
+        if n_atoms == 1:
+            output.bias.fill_(value)
+            return
+        position = ((value - support[0]) / (support[1] - support[0])).clamp(0, n_atoms - 1)
+        lower = int(position.floor().clamp(max=n_atoms - 2))
+        probs = th.zeros(n_atoms, device=support.device)
+        probs[lower], probs[lower + 1] = 1.0 - (position - lower), position - lower
+        probs = (1.0 - floor) * probs + floor / n_atoms
+        output.bias.copy_(probs.log().repeat(output.bias.shape[0] // n_atoms))
+
+
 class DistributionalCritic(NormalizedModel):
     """
     An ensemble of ``n_critics`` critics Z(s, a), each categorical over ``n_atoms`` atoms on [v_min, v_max]
@@ -112,6 +138,9 @@ class DistributionalCritic(NormalizedModel):
     :param v_max: highest atom
     :param n_critics: ensemble size (the target uses the minimum over the ensemble)
     :param layer_norm: LayerNorm and tanh after the first layer (Acme's ``LayerNormMLP``, see ``make_body``)
+    :param init_value: the value the untrained critic predicts, set in its output layer's bias (see
+        :func:`init_output_bias`); None: PyTorch's initialisation, where a categorical critic's values start near the
+        middle of its support
     """
 
     def __init__(
@@ -123,10 +152,11 @@ class DistributionalCritic(NormalizedModel):
         net_arch: list[int] | str,
         activation_fn: type[nn.Module] = nn.ReLU,
         n_atoms: int = 21,
-        v_min: float = 0.0,
-        v_max: float = 100.0,
+        v_min: float = PAPER_SUPPORT[0],
+        v_max: float = PAPER_SUPPORT[1],
         n_critics: int = 1,
         layer_norm: bool = False,
+        init_value: float | None = None,
         normalize_images: bool = True,
     ) -> None:
         super().__init__(observation_space, action_space, features_extractor, normalize_images)
@@ -142,7 +172,10 @@ class DistributionalCritic(NormalizedModel):
         self.q_networks = nn.ModuleList()
         for _ in range(n_critics):
             body = self._make_body(features_dim + self.action_dim, net_arch, activation_fn)
-            self.q_networks.append(nn.Sequential(body, nn.Linear(body.output_dim, n_atoms)))
+            output = nn.Linear(body.output_dim, n_atoms)
+            if init_value is not None:
+                init_output_bias(output, init_value, self.support)
+            self.q_networks.append(nn.Sequential(body, output))
 
     def _make_body(self, input_dim: int, net_arch: list[int] | str, activation_fn: type[nn.Module]) -> nn.Module:
         return make_body(input_dim, net_arch, activation_fn, torso_dim=400, layer_norm=self.layer_norm)
@@ -221,11 +254,14 @@ class CRRPolicy(OfflinePolicy):
     :param tanh_means: bound the components' means to the action bounds with tanh (d3rlpy's location); the paper's
         means are unbounded, their samples clipped
     :param n_atoms: atoms of the categorical critic (paper: 21; 1 gives a scalar critic trained with MSE)
-    :param v_min: lowest atom (paper: 0)
-    :param v_max: highest atom (paper: 100)
+    :param v_min: lowest atom; None (the default): the paper's 0, unless the paper's [0, 100] cannot hold the values
+        the dataset's rewards imply (``sb3_crr.datasets.implied_support``), which the algorithm then sizes it to
+    :param v_max: highest atom; None (the default): the paper's 100, or sized the same way
     :param n_critics: critics in the ensemble; the TD target uses the minimum
     :param critic_layer_norm: the critic's first layer is followed by LayerNorm and tanh (Acme's ``LayerNormMLP``;
         an MLP ``net_arch`` only: the paper's network has its own LayerNorm)
+    :param critic_init_value: the value the untrained critic predicts (``init_output_bias``); None: PyTorch's
+        initialisation
     :param acting_mode: how ``predict(deterministic=True)`` acts, one of ``sb3_crr.acting.ACTING_MODES``
         (``predict(deterministic=False)`` samples the policy)
     :param cwp_beta: temperature of CWP's softmax over Q
@@ -240,6 +276,7 @@ class CRRPolicy(OfflinePolicy):
     trained_networks = ("actor", "critic")
     acting_modes: ClassVar[tuple[str, ...]] = tuple(ACTING_MODES)
     sampling_mode = "stochastic"
+    support_from_rewards = True
     actor: MixtureActor
     critic: DistributionalCritic
     actor_target: MixtureActor
@@ -257,10 +294,11 @@ class CRRPolicy(OfflinePolicy):
         min_std: float = 1e-4,
         tanh_means: bool = False,
         n_atoms: int = 21,
-        v_min: float = 0.0,
-        v_max: float = 100.0,
+        v_min: float | None = None,
+        v_max: float | None = None,
         n_critics: int = 1,
         critic_layer_norm: bool = False,
+        critic_init_value: float | None = None,
         acting_mode: str = "deterministic",
         cwp_beta: float = 1.0,
         n_action_samples: int = 4,
@@ -296,6 +334,7 @@ class CRRPolicy(OfflinePolicy):
                 "critic_layer_norm=True is for an MLP critic; the paper's critic network (net_arch='paper') has its "
                 "own LayerNorm: drop critic_layer_norm or give net_arch a list of layer sizes"
             )
+        v_min, v_max = critic_support(v_min, v_max)
         self.critic_kwargs = dict(
             net_arch=self.arch("qf"),
             n_atoms=n_atoms,
@@ -303,6 +342,7 @@ class CRRPolicy(OfflinePolicy):
             v_max=v_max,
             n_critics=n_critics,
             layer_norm=critic_layer_norm,
+            init_value=critic_init_value,
         )
         self.cwp_beta = cwp_beta
         self.n_action_samples = n_action_samples
@@ -354,6 +394,7 @@ class CRRPolicy(OfflinePolicy):
             v_max=self.critic_kwargs["v_max"],
             n_critics=self.critic_kwargs["n_critics"],
             critic_layer_norm=self.critic_kwargs["layer_norm"],
+            critic_init_value=self.critic_kwargs["init_value"],
             cwp_beta=self.cwp_beta,
             n_action_samples=self.n_action_samples,
         )
