@@ -101,30 +101,36 @@ class MixtureActor(NormalizedModel):
         return GaussianMixture(logits, means, stds)
 
 
-def init_output_bias(output: nn.Linear, value: float, support: th.Tensor, floor: float = 0.01) -> None:
+def init_output_bias(output: nn.Linear, value: float, support: th.Tensor) -> None:
     """
     Set a critic's output bias so that, before training, it predicts ``value`` (up to its weights' small noise): a
-    scalar critic's bias is ``value``; a categorical critic's are the log-probabilities of ``value`` split between
-    its two neighbouring atoms (clamped to the support), mixed with ``floor`` of a uniform distribution. A critic
-    that starts near the values of the data needs fewer rounds of policy evaluation (target copies) to reach them
-    than one that starts at its support's middle. Draws no random numbers.
+    scalar critic's bias is ``value``; a categorical critic's are the logits ``λ · z`` of the distribution of
+    largest entropy on the atoms ``z`` whose mean is ``value`` (clamped inside the support; λ = 0, the uniform
+    distribution, at the support's middle). A critic that starts near the values of the data needs fewer rounds of
+    policy evaluation (target copies) to reach them than one that starts at its support's middle. Draws no random
+    numbers.
 
     :param output: the critic's output layer, ``n_atoms`` outputs (or ``n_actions * n_atoms``, one block per action)
     :param value: the value to predict
     :param support: ``(n_atoms,)`` the atoms (one zero for a scalar critic)
-    :param floor: the share of a uniform distribution in a categorical critic's initial probabilities
     """
     n_atoms = support.shape[0]
     with th.no_grad():
         if n_atoms == 1:
             output.bias.fill_(value)
             return
-        position = ((value - support[0]) / (support[1] - support[0])).clamp(0, n_atoms - 1)
-        lower = int(position.floor().clamp(max=n_atoms - 2))
-        probs = th.zeros(n_atoms, device=support.device)
-        probs[lower], probs[lower + 1] = 1.0 - (position - lower), position - lower
-        probs = (1.0 - floor) * probs + floor / n_atoms
-        output.bias.copy_(probs.log().repeat(output.bias.shape[0] // n_atoms))
+        atoms = support.double()
+        unit = (atoms - atoms[0]) / (atoms[-1] - atoms[0])  # in [0, 1]
+        target = float(((th.tensor(value, dtype=th.float64) - atoms[0]) / (atoms[-1] - atoms[0])).clamp(0.01, 0.99))
+        low, high = -200.0, 200.0  # the mean of softmax(λ · unit) rises with λ: bisect for the target's
+        for _ in range(100):
+            slope = (low + high) / 2
+            if float((th.softmax(slope * unit, dim=0) * unit).sum()) < target:
+                low = slope
+            else:
+                high = slope
+        logits = ((low + high) / 2 * unit).to(output.bias.dtype)
+        output.bias.copy_((logits - logits.mean()).repeat(output.bias.shape[0] // n_atoms))
 
 
 class DistributionalCritic(NormalizedModel):
