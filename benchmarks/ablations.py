@@ -79,9 +79,6 @@ FACTORS: dict[str, dict[str, Any]] = {
     # data `collect` made on the AMD EPYC of ablations/reward_sized_support/ (r_max 0.4797)
     "support_0_37": dict(policy_kwargs=dict(v_max=37.03723549842831)),
     "support_0_48": dict(policy_kwargs=dict(v_max=47.97025918960567)),
-    # the untrained critic predicts the value of the dataset's mean reward (mean(r) / (1 - γ)) instead of about
-    # its support's middle (50 on [0, 100])
-    "critic_init_dataset": dict(policy_kwargs=dict(critic_init_value="dataset")),
     # Acme's LayerNormMLP torso on the critic (LayerNorm and tanh after its first layer)
     "critic_layer_norm": dict(policy_kwargs=dict(critic_layer_norm=True)),
     # two critics, the TD target from their minimum

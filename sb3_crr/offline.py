@@ -43,7 +43,6 @@ from sb3_crr.datasets import (
     implied_support,
     load_dataset,
     load_embedded,
-    mean_reward_value,
     observation_statistics,
     support_holds,
 )
@@ -319,16 +318,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         the default of CRR's policies): the paper's [0, 100] where it holds the values the dataset's rewards imply,
         in the critic's units (``implied_support`` times ``reward_scale``: ``[min(0, r_min), max(0, r_max)] / (1 - γ)``),
         and those values' range where it does not (rewards below 0 or above 1 at γ = 0.99), written into
-        ``policy_kwargs``, which the model saves. (Narrowing [0, 100] to small rewards did not raise returns on the
-        benchmark's tasks: ``benchmarks/results/ablations/reward_sized_support/``.)
+        ``policy_kwargs``, which the model saves. (Narrowing [0, 100] to small rewards measured within noise of it on
+        the benchmark's tasks: ``benchmarks/results/ablations/reward_sized_support/``.)
         """
-        if not getattr(self.policy_class, "support_from_rewards", False):
-            return
-        if self.policy_kwargs.get("critic_init_value") == "dataset":
-            self.policy_kwargs["critic_init_value"] = mean_reward_value(dataset, self.gamma) * self.reward_scale
         unset = [key for key in ("v_min", "v_max") if self.policy_kwargs.get(key) is None]
-        if not unset:
-            return
+        if not getattr(self.policy_class, "support_from_rewards", False) or not unset or not 0.0 <= self.gamma < 1.0:
+            return  # (γ = 1 bounds no value: a categorical critic's check of the dataset says so)
         need_min, need_max = (value * self.reward_scale for value in implied_support(dataset, self.gamma))
         fits = support_holds(PAPER_SUPPORT[0], PAPER_SUPPORT[1], need_min, need_max)
         for key, paper, implied in zip(("v_min", "v_max"), PAPER_SUPPORT, (need_min, need_max), strict=True):

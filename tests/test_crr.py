@@ -1,5 +1,4 @@
 import os
-import re
 import warnings
 
 import numpy as np
@@ -219,30 +218,6 @@ def test_the_critic_support_is_the_papers_where_it_holds_the_rewards_values_and_
     dataset.rewards[:] = dataset.rewards + 1.1  # in [1, 1.4]: values above the paper's 100 at gamma 0.99
     above = tiny(env, dataset).policy.critic.support
     assert above[[0, -1]].tolist() == [0.0, pytest.approx(100 * float(dataset.rewards.max()))]
-
-
-@pytest.mark.parametrize("critic", [dict(n_atoms=21), dict(n_atoms=1), dict(n_atoms=11, n_critics=2)])
-def test_an_untrained_critic_predicts_the_datasets_mean_reward_value_on_request_and_draws_nothing_for_it(env, critic):
-    dataset = make_dataset(terminal_every=10)
-    expected = float(dataset.rewards.mean(dtype=np.float64)) / (1 - 0.99)  # about 50: rewards uniform in [0, 1]
-    dataset.rewards[:] *= 0.1  # values about 5, the default critic's about 50 (the middle of [0, 100])
-    expected *= 0.1
-    model = tiny(env, dataset, policy_kwargs=dict(critic, critic_init_value="dataset"))
-    assert model.policy_kwargs["critic_init_value"] == pytest.approx(expected)
-    obs = th.as_tensor(dataset.observations[:64])
-    actions = th.as_tensor(dataset.actions[:64])
-    with th.no_grad():
-        values = model.policy.critic.values(model.policy.critic(obs, actions))
-    assert values.shape[0] == critic.get("n_critics", 1) and values.mean().item() == pytest.approx(expected, abs=1.5)
-    default = tiny(env, dataset, policy_kwargs=critic)
-    with th.no_grad():
-        start = default.policy.critic.values(default.policy.critic(obs, actions)).mean().item()
-    assert start > 3 * expected if critic["n_atoms"] > 1 else abs(start) < 1  # the middle of [0, 100]; a scalar's 0
-    initialised = model.policy.state_dict()
-    biases = [name for name in initialised if re.fullmatch(r"critic(_target)?\.q_networks\.\d+\.1\.bias", name)]
-    assert len(biases) == 2 * critic.get("n_critics", 1)
-    for name, param in default.policy.state_dict().items():  # the same draws: only the critics' output biases differ
-        assert th.equal(param, initialised[name]) != (name in biases), name
 
 
 @pytest.mark.parametrize("critic", [dict(n_atoms=21, v_min=0.0, v_max=100.0), dict(n_atoms=1)])

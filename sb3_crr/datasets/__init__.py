@@ -9,7 +9,7 @@ from sb3_crr.datasets.minari_format import read_minari, write_minari
 from sb3_crr.datasets.npz import read_npz, write_npz
 from sb3_crr.datasets.sb3_buffer import from_replay_buffer, load_replay_buffer_file
 from sb3_crr.datasets.statistics import observation_statistics, scale_rewards
-from sb3_crr.datasets.validation import check_reward_support, implied_support, mean_reward_value, support_holds
+from sb3_crr.datasets.validation import check_reward_support, implied_support, support_holds
 
 __all__ = [
     "DatasetError",
@@ -22,7 +22,6 @@ __all__ = [
     "load_dataset",
     "load_embedded",
     "load_replay_buffer_file",
-    "mean_reward_value",
     "observation_statistics",
     "read_hdf5",
     "read_minari",

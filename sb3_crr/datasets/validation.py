@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import warnings
 
-import numpy as np
-
 from sb3_crr.datasets.dataset import OfflineDataset
 
 
@@ -28,29 +26,13 @@ def implied_support(dataset: OfflineDataset, gamma: float) -> tuple[float, float
     :param gamma: discount factor, ``0 <= gamma < 1``
     :return: ``(v_min, v_max)`` that covers every discounted return
     """
-    r_min, r_max = float(dataset.rewards.min()), float(dataset.rewards.max())
-    horizon = _horizon(dataset, gamma)
-    return min(0.0, r_min) * horizon, max(0.0, r_max) * horizon
-
-
-def mean_reward_value(dataset: OfflineDataset, gamma: float) -> float:
-    """
-    The value of earning the dataset's mean reward at every step: ``mean(r)`` times the horizon factor of
-    :func:`implied_support`; about the behaviour's average value, a prior for an untrained critic.
-
-    :param dataset: the dataset
-    :param gamma: discount factor, ``0 <= gamma < 1``
-    """
-    return float(dataset.rewards.mean(dtype=np.float64)) * _horizon(dataset, gamma)
-
-
-def _horizon(dataset: OfflineDataset, gamma: float) -> float:
-    """``1 / (1 - γ)``, or ``(1 - γ^T) / (1 - γ)`` over the longest episode when every episode terminates."""
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma: {gamma} must lie in [0, 1) for a bounded value support.")
+    r_min, r_max = float(dataset.rewards.min()), float(dataset.rewards.max())
+    horizon = 1.0 / (1.0 - gamma)
     if dataset.episode_terminated.all():
-        return (1.0 - gamma ** int(dataset.episode_lengths.max())) / (1.0 - gamma)
-    return 1.0 / (1.0 - gamma)
+        horizon = (1.0 - gamma ** int(dataset.episode_lengths.max())) / (1.0 - gamma)
+    return min(0.0, r_min) * horizon, max(0.0, r_max) * horizon
 
 
 def check_reward_support(dataset: OfflineDataset, gamma: float, v_min: float, v_max: float) -> bool:

@@ -101,38 +101,6 @@ class MixtureActor(NormalizedModel):
         return GaussianMixture(logits, means, stds)
 
 
-def init_output_bias(output: nn.Linear, value: float, support: th.Tensor) -> None:
-    """
-    Set a critic's output bias so that, before training, it predicts ``value`` (up to its weights' small noise): a
-    scalar critic's bias is ``value``; a categorical critic's are the logits ``λ · z`` of the distribution of
-    largest entropy on the atoms ``z`` whose mean is ``value`` (clamped inside the support; λ = 0, the uniform
-    distribution, at the support's middle). A critic that starts near the values of the data needs fewer rounds of
-    policy evaluation (target copies) to reach them than one that starts at its support's middle. Draws no random
-    numbers.
-
-    :param output: the critic's output layer, ``n_atoms`` outputs (or ``n_actions * n_atoms``, one block per action)
-    :param value: the value to predict
-    :param support: ``(n_atoms,)`` the atoms (one zero for a scalar critic)
-    """
-    n_atoms = support.shape[0]
-    with th.no_grad():
-        if n_atoms == 1:
-            output.bias.fill_(value)
-            return
-        atoms = support.double()
-        unit = (atoms - atoms[0]) / (atoms[-1] - atoms[0])  # in [0, 1]
-        target = float(((th.tensor(value, dtype=th.float64) - atoms[0]) / (atoms[-1] - atoms[0])).clamp(0.01, 0.99))
-        low, high = -200.0, 200.0  # the mean of softmax(λ · unit) rises with λ: bisect for the target's
-        for _ in range(100):
-            slope = (low + high) / 2
-            if float((th.softmax(slope * unit, dim=0) * unit).sum()) < target:
-                low = slope
-            else:
-                high = slope
-        logits = ((low + high) / 2 * unit).to(output.bias.dtype)
-        output.bias.copy_((logits - logits.mean()).repeat(output.bias.shape[0] // n_atoms))
-
-
 class DistributionalCritic(NormalizedModel):
     """
     An ensemble of ``n_critics`` critics Z(s, a), each categorical over ``n_atoms`` atoms on [v_min, v_max]
@@ -144,9 +112,6 @@ class DistributionalCritic(NormalizedModel):
     :param v_max: highest atom
     :param n_critics: ensemble size (the target uses the minimum over the ensemble)
     :param layer_norm: LayerNorm and tanh after the first layer (Acme's ``LayerNormMLP``, see ``make_body``)
-    :param init_value: the value the untrained critic predicts, set in its output layer's bias (see
-        :func:`init_output_bias`); None: PyTorch's initialisation, where a categorical critic's values start near the
-        middle of its support
     """
 
     def __init__(
@@ -162,7 +127,6 @@ class DistributionalCritic(NormalizedModel):
         v_max: float = PAPER_SUPPORT[1],
         n_critics: int = 1,
         layer_norm: bool = False,
-        init_value: float | None = None,
         normalize_images: bool = True,
     ) -> None:
         super().__init__(observation_space, action_space, features_extractor, normalize_images)
@@ -178,10 +142,7 @@ class DistributionalCritic(NormalizedModel):
         self.q_networks = nn.ModuleList()
         for _ in range(n_critics):
             body = self._make_body(features_dim + self.action_dim, net_arch, activation_fn)
-            output = nn.Linear(body.output_dim, n_atoms)
-            if init_value is not None:
-                init_output_bias(output, init_value, self.support)
-            self.q_networks.append(nn.Sequential(body, output))
+            self.q_networks.append(nn.Sequential(body, nn.Linear(body.output_dim, n_atoms)))
 
     def _make_body(self, input_dim: int, net_arch: list[int] | str, activation_fn: type[nn.Module]) -> nn.Module:
         return make_body(input_dim, net_arch, activation_fn, torso_dim=400, layer_norm=self.layer_norm)
@@ -266,8 +227,6 @@ class CRRPolicy(OfflinePolicy):
     :param n_critics: critics in the ensemble; the TD target uses the minimum
     :param critic_layer_norm: the critic's first layer is followed by LayerNorm and tanh (Acme's ``LayerNormMLP``;
         an MLP ``net_arch`` only: the paper's network has its own LayerNorm)
-    :param critic_init_value: the value the untrained critic predicts (``init_output_bias``); None: PyTorch's
-        initialisation
     :param acting_mode: how ``predict(deterministic=True)`` acts, one of ``sb3_crr.acting.ACTING_MODES``
         (``predict(deterministic=False)`` samples the policy)
     :param cwp_beta: temperature of CWP's softmax over Q
@@ -304,7 +263,6 @@ class CRRPolicy(OfflinePolicy):
         v_max: float | None = None,
         n_critics: int = 1,
         critic_layer_norm: bool = False,
-        critic_init_value: float | None = None,
         acting_mode: str = "deterministic",
         cwp_beta: float = 1.0,
         n_action_samples: int = 4,
@@ -348,7 +306,6 @@ class CRRPolicy(OfflinePolicy):
             v_max=v_max,
             n_critics=n_critics,
             layer_norm=critic_layer_norm,
-            init_value=critic_init_value,
         )
         self.cwp_beta = cwp_beta
         self.n_action_samples = n_action_samples
@@ -400,7 +357,6 @@ class CRRPolicy(OfflinePolicy):
             v_max=self.critic_kwargs["v_max"],
             n_critics=self.critic_kwargs["n_critics"],
             critic_layer_norm=self.critic_kwargs["layer_norm"],
-            critic_init_value=self.critic_kwargs["init_value"],
             cwp_beta=self.cwp_beta,
             n_action_samples=self.n_action_samples,
         )
