@@ -264,12 +264,12 @@ def _add_train(commands: Any) -> None:
     train.add_argument("--advantage", default=TRAIN_DEFAULTS["advantage"], choices=["mean", "max"])
     train.add_argument("--batch-size", type=int, default=TRAIN_DEFAULTS["batch_size"])
     train.add_argument("--learning-rate", type=float, default=TRAIN_DEFAULTS["learning_rate"])
-    train.add_argument(
-        "--v-min", type=float, default=None, help="lowest atom of the critic's support (default: min(0, r_min) / (1 - gamma))"
+    unset = (
+        "default: the paper's [0, 100], or where it cannot hold them the values the rewards imply, "
+        "[min(0, r_min), max(0, r_max)] / (1 - gamma)"
     )
-    train.add_argument(
-        "--v-max", type=float, default=None, help="highest atom of the critic's support (default: max(0, r_max) / (1 - gamma))"
-    )
+    train.add_argument("--v-min", type=float, default=None, help=f"lowest atom of the critic's support ({unset})")
+    train.add_argument("--v-max", type=float, default=None, help=f"highest atom of the critic's support ({unset})")
     train.add_argument(
         "--acting-mode", default=None, choices=list(ACTING_MODES), help="how the trained policy acts (default: CRR's)"
     )
