@@ -211,6 +211,10 @@ def test_the_critic_support_is_the_papers_where_it_holds_the_rewards_values_and_
     assert np.array_equal(model.policy.critic_target.support.cpu().numpy(), support)
     model.save(tmp_path / "sized")
     loaded = CRR.load(tmp_path / "sized")  # no dataset: the saved support, not the paper's
+    assert (loaded.policy_kwargs["v_min"], loaded.policy_kwargs["v_max"]) == (
+        model.policy_kwargs["v_min"],
+        model.policy_kwargs["v_max"],
+    )
     assert np.array_equal(loaded.policy.critic.support.cpu().numpy(), support)
     given = tiny(env, dataset, gamma=0.9, policy_kwargs=dict(v_max=50.0))  # what is given stays; the rest is sized
     assert given.policy.critic.support[-1].item() == 50.0
