@@ -10,6 +10,8 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+from sb3_crr.policies.base import PAPER_SUPPORT
+
 _BASE: dict[str, dict[str, Any]] = {
     "bc": dict(filter="bc"),
     "crr_exp": dict(filter="exp", advantage="mean"),
@@ -34,7 +36,15 @@ PAPER_SETTINGS: dict[str, Any] = dict(
     normalize_observations=False,
     acting_mode="cwp",
     cwp_beta=1.0,
-    policy_kwargs=dict(net_arch="paper", n_components=5, min_std=1e-4, tanh_means=False, n_atoms=21, v_min=0.0, v_max=100.0),
+    policy_kwargs=dict(
+        net_arch="paper",
+        n_components=5,
+        min_std=1e-4,
+        tanh_means=False,
+        n_atoms=21,
+        v_min=PAPER_SUPPORT[0],
+        v_max=PAPER_SUPPORT[1],
+    ),
 )
 
 PRESETS: dict[str, dict[str, Any]] = {}
