@@ -83,6 +83,8 @@ FACTORS: dict[str, dict[str, Any]] = {
     "critic_layer_norm": dict(policy_kwargs=dict(critic_layer_norm=True)),
     # two critics, the TD target from their minimum
     "two_critics": dict(policy_kwargs=dict(n_critics=2)),
+    # 51 atoms on the same support (C51's and Acme's D4PG's count) instead of the paper's 21: 2.5 times the resolution
+    "atoms_51": dict(policy_kwargs=dict(n_atoms=51)),
 }
 
 
