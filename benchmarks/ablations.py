@@ -85,6 +85,9 @@ FACTORS: dict[str, dict[str, Any]] = {
     "two_critics": dict(policy_kwargs=dict(n_critics=2)),
     # 51 atoms on the same support (C51's and Acme's D4PG's count) instead of the paper's 21: 2.5 times the resolution
     "atoms_51": dict(policy_kwargs=dict(n_atoms=51)),
+    # the critic's TD target over 3 logged steps (the n-step return of D4PG) instead of 1: each target copy carries
+    # the value 3 steps further back, at the price of the logged actions' returns inside those steps
+    "n_step_3": dict(n_step=3),
 }
 
 

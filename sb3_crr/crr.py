@@ -116,6 +116,8 @@ class CRR(OfflineAlgorithm):
         target averages (1: one sample, as the paper's reference code and d3rlpy)
     :param k_step: K of appendix A.3: with ``k_step > 1`` the advantage's Q(s, a) is replaced by the K-step return
         Σ_{i<K} γ^i r_{t+i} + γ^K mean_j Q(s_{t+K}, ã_j) (an ablation that hurts; 1 is CRR proper)
+    :param n_step: n, steps of the critic's TD target: Σ_{i<n} γ^i r_{t+i} + γ^n Z(s_{t+n}, a'), a' ~ π_target,
+        stopped at the episode's end (1: one-step TD, the paper's; D4PG's ``n_step``). Feed-forward policies only
     :param sequence_length: recurrent policies only: trained steps per window (default 40, the length of RL
         Unplugged's locomotion sequence datasets)
     :param burn_in: recurrent policies only: steps before each window that advance the LSTM states from zero
@@ -177,6 +179,7 @@ class CRR(OfflineAlgorithm):
         "n_action_samples",
         "n_target_samples",
         "k_step",
+        "n_step",
         "trains_critic",
     )
 
@@ -195,6 +198,7 @@ class CRR(OfflineAlgorithm):
         n_action_samples: int = 4,
         n_target_samples: int = 1,
         k_step: int = 1,
+        n_step: int = 1,
         sequence_length: int | None = None,
         burn_in: int | None = None,
         sequence_period: int | None = None,
@@ -220,10 +224,10 @@ class CRR(OfflineAlgorithm):
             raise ValueError(f"filter must be one of {losses.FILTERS}, got {filter!r}")
         if advantage not in losses.ADVANTAGES:
             raise ValueError(f"advantage must be one of {losses.ADVANTAGES}, got {advantage!r}")
-        if k_step < 1 or n_action_samples < 1 or n_target_samples < 1:
+        if k_step < 1 or n_step < 1 or n_action_samples < 1 or n_target_samples < 1:
             raise ValueError(
-                f"k_step, n_action_samples and n_target_samples must be >= 1, got {k_step}, {n_action_samples} and "
-                f"{n_target_samples}"
+                f"k_step, n_step, n_action_samples and n_target_samples must be >= 1, got {k_step}, {n_step}, "
+                f"{n_action_samples} and {n_target_samples}"
             )
         if beta <= 0 or cwp_beta <= 0:
             raise ValueError(f"beta and cwp_beta must be > 0, got {beta} and {cwp_beta}")
@@ -242,6 +246,11 @@ class CRR(OfflineAlgorithm):
                 f"compile_step must be True, False or a torch.compile mode {_COMPILE_MODES}, got {compile_step!r}"
             )
         recurrent = is_recurrent(policy, self.policy_aliases)
+        if recurrent and n_step != 1:
+            raise ValueError(
+                f"n_step={n_step}: the n-step TD target is built for transitions; a recurrent policy trains with "
+                "one-step TD inside its windows (drop n_step, or use a feed-forward policy)"
+            )
         sequence = sequence_settings(recurrent, sequence_length, burn_in, sequence_period, compile_step)
         if batch_size is None:
             batch_size = SEQUENCE_BATCH_SIZE if recurrent else TRANSITION_BATCH_SIZE  # A.4.2
@@ -277,6 +286,7 @@ class CRR(OfflineAlgorithm):
         self.n_action_samples = n_action_samples
         self.n_target_samples = n_target_samples
         self.k_step = k_step
+        self.n_step = n_step
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         self.compile_step = compile_step
         if acting_mode is None:
@@ -402,14 +412,15 @@ class CRR(OfflineAlgorithm):
 
     def _step_inputs(self, indices: th.Tensor, noise: StepNoise | None = None) -> tuple[Samples, Samples | None, StepNoise]:
         """
-        Everything random in a step on transitions, drawn before its forward pass: the 1-step transitions at
-        ``indices``, the K-step ones (``k_step > 1``, else None) and the policy draws. ``sb3_crr.multirun`` stacks
+        Everything random in a step on transitions, drawn before its forward pass: the transitions at ``indices``
+        with ``n_step``-step returns (the critic's TD target; 1-step when the critic is not trained), the K-step ones
+        of the advantage (``k_step > 1``, else None) and the policy draws. ``sb3_crr.multirun`` stacks
         these per model. Called once per step (alone or side by side), it also counts the steps that skip the critic.
         """
         assert self.replay_buffer is not None
         if not self.trains_critic:
             self._critic_skipped_steps += 1
-        data = self.replay_buffer.get(indices, n_step=1)
+        data = self.replay_buffer.get(indices, n_step=self.n_step if self.trains_critic else 1)
         kstep = self.k_step > 1 and self.trains_critic
         kdata = self.replay_buffer.get(indices, n_step=self.k_step) if kstep else None
         return data, kdata, noise if noise is not None else self._draw_noise(len(indices))

@@ -240,7 +240,7 @@ def test_td_target_over_several_policy_samples_is_the_mean_of_the_one_sample_tar
 
 
 def test_n_target_samples_is_checked_saved_and_changes_training(env, dataset, tmp_path):
-    with pytest.raises(ValueError, match="n_target_samples must be >= 1, got 1, 4 and 0"):
+    with pytest.raises(ValueError, match="n_target_samples must be >= 1, got 1, 1, 4 and 0"):
         tiny(env, dataset, n_target_samples=0)
     model = tiny(env, dataset, n_target_samples=4).learn(20)
     model.save(tmp_path / "model")
@@ -248,3 +248,27 @@ def test_n_target_samples_is_checked_saved_and_changes_training(env, dataset, tm
     one = tiny(env, dataset).learn(20)
     vector = th.nn.utils.parameters_to_vector
     assert not th.allclose(vector(model.policy.critic.parameters()), vector(one.policy.critic.parameters()))
+
+
+def test_n_step_td_target_bootstraps_from_the_state_n_steps_on_and_stops_at_episode_ends(env, tmp_path):
+    from sb3_crr.steps import transition_inputs
+
+    dataset = make_dataset(n_episodes=2, length=5)  # episode 0 is truncated, episode 1 terminates
+    model = tiny(env, dataset, gamma=0.9, n_step=3, normalize_observations=False)
+    data, _, _ = model._step_inputs(th.tensor([0, 3, 8]))  # 3 steps in reach; 2 left (truncated); 2 left (terminal)
+    r = th.as_tensor(dataset.rewards)
+    returns = [r[0] + 0.9 * r[1] + 0.81 * r[2], r[3] + 0.9 * r[4], r[8] + 0.9 * r[9]]
+    assert th.allclose(data.rewards.squeeze(1), th.stack(returns))
+    # observation rows: episode 0 holds 0-5, episode 1 holds 6-11; s_{t+k} with k = min(3, steps left)
+    assert th.equal(data.next_observations, th.as_tensor(dataset.observations[[3, 5, 11]]))
+    bootstrap = transition_inputs(model.policy, data, model.reward_scale).bootstrap
+    assert th.allclose(bootstrap, th.tensor([0.9**3, 0.9**2, 0.0]))  # γ^k, and nothing past a terminal state
+    one_step, _, _ = tiny(env, dataset, gamma=0.9, normalize_observations=False)._step_inputs(th.tensor([0, 3, 8]))
+    assert th.allclose(one_step.rewards.squeeze(1), r[[0, 3, 8]])
+    model.learn(5)
+    model.save(tmp_path / "model")
+    assert CRR.load(tmp_path / "model").n_step == 3
+    with pytest.raises(ValueError, match="n_step"):
+        tiny(env, dataset, n_step=0)
+    with pytest.raises(ValueError, match="n_step=3: the n-step TD target is built for transitions"):
+        CRR("MlpLstmPolicy", env, dataset=dataset, n_step=3)
