@@ -418,11 +418,11 @@ class CRR(OfflineAlgorithm):
         these per model. Called once per step (alone or side by side), it also counts the steps that skip the critic.
         """
         assert self.replay_buffer is not None
-        if not self.trains_critic:
+        trains_critic = self.trains_critic
+        if not trains_critic:
             self._critic_skipped_steps += 1
-        data = self.replay_buffer.get(indices, n_step=self.n_step if self.trains_critic else 1)
-        kstep = self.k_step > 1 and self.trains_critic
-        kdata = self.replay_buffer.get(indices, n_step=self.k_step) if kstep else None
+        data = self.replay_buffer.get(indices, n_step=self.n_step if trains_critic else 1)
+        kdata = self.replay_buffer.get(indices, n_step=self.k_step) if self.k_step > 1 and trains_critic else None
         return data, kdata, noise if noise is not None else self._draw_noise(len(indices))
 
     def _draw_noise(self, batch_size: int, later_size: int | None = None) -> StepNoise:
