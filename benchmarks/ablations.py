@@ -88,6 +88,8 @@ FACTORS: dict[str, dict[str, Any]] = {
     # the critic's TD target over 3 logged steps (the n-step return of D4PG) instead of 1: each target copy carries
     # the value 3 steps further back, at the price of the logged actions' returns inside those steps
     "n_step_3": dict(n_step=3),
+    # the same over 2 logged steps: half of n_step_3's reach per copy, fewer logged actions inside the target
+    "n_step_2": dict(n_step=2),
 }
 
 
