@@ -74,6 +74,7 @@ def _build_model(args: argparse.Namespace) -> Any:
         learning_rate=args.learning_rate,
         on_nonfinite=args.on_nonfinite,
         normalize_observations=False if args.raw_observations else None,  # None: CRR's default
+        n_step=args.n_step,  # None: CRR's default
         **({} if args.acting_mode is None else dict(acting_mode=args.acting_mode)),
         seed=args.seed,
         device=args.device,
@@ -278,6 +279,13 @@ def _add_train(commands: Any) -> None:
         "--raw-observations",
         action="store_true",
         help="train on raw observations, as the paper (default: vector observations standardised by the dataset's statistics)",
+    )
+    train.add_argument(
+        "--n-step",
+        type=int,
+        default=None,
+        metavar="N",
+        help="steps of the critic's TD target (default: CRR's; 1: one-step TD, as the paper)",
     )
     train.add_argument("--eval-episodes", type=int, default=TRAIN_DEFAULTS["eval_episodes"])
     train.add_argument("--seed", type=int, default=0)
