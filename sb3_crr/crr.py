@@ -64,7 +64,7 @@ _CRITIC_STATS = ("critic_loss", "q_mean", "advantage_mean")  # meaningless when 
 
 Samples = ReplayBufferSamples | DictReplayBufferSamples
 #: The critic's TD target steps for Box actions with a feed-forward policy: 2 raised CRR's returns over one-step TD
-#: on average over five dm-control tasks, 1.23x / 1.15x at 5k / 10k steps, fish-swim level within noise
+#: on average over five dm-control tasks, 1.20x / 1.16x at 5k / 10k steps, fish-swim level within noise
 #: (benchmarks/results/ablations/n_step_2/); recurrent policies, Discrete actions and goal relabelling keep 1.
 DEFAULT_N_STEP = 2
 _COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
