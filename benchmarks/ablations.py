@@ -42,6 +42,7 @@ BASE: dict[str, Any] = dict(
     advantage="max",
     learning_rate=3e-4,
     n_action_samples=4,
+    n_step=1,
     target_update_interval=100,
     tau=1.0,
     normalize_observations=False,

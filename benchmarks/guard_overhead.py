@@ -58,6 +58,7 @@ def runner(cls: type[CRR], dataset: object, batch_size: int, device: th.device, 
         filter="exp",
         advantage="mean",
         n_action_samples=speed.N_SAMPLES,
+        n_step=1,  # one-step TD, like speed.py's like-for-like runs
         target_update_interval=speed.TARGET_INTERVAL,
         device=device,
         seed=0,
@@ -76,7 +77,7 @@ def guard_microseconds(device: th.device, batch_size: int, repeats: int = 2000) 
     """
     model = CRR(
         "MlpPolicy", speed.SpacesEnv(), dataset=speed.make_dataset(n_episodes=10), batch_size=batch_size, device=device,
-        seed=0, policy_kwargs=dict(speed.LIKE_FOR_LIKE),
+        seed=0, n_step=1, policy_kwargs=dict(speed.LIKE_FOR_LIKE),
     )  # fmt: skip
     model.set_logger(configure(None, []))
     model.train(gradient_steps=3, batch_size=batch_size)  # gradients, optimiser states, stats in place

@@ -96,7 +96,9 @@ def build(path: Path, mmap: bool, batch_size: int) -> object:
 
     policy_kwargs = dict(net_arch=[256, 256], n_atoms=1, n_components=1)
     dataset = load_dataset(path, mmap=mmap)
-    model = CRR("MlpPolicy", None, dataset=dataset, batch_size=batch_size, seed=0, device="cpu", policy_kwargs=policy_kwargs)
+    model = CRR(
+        "MlpPolicy", None, dataset=dataset, batch_size=batch_size, seed=0, device="cpu", n_step=1, policy_kwargs=policy_kwargs
+    )  # n_step=1: one-step TD, as the committed results were made
     model.set_logger(configure(None, []))
     return model
 

@@ -33,6 +33,7 @@ def run(filter_: str, advantage: str, steps: int, seed: int, episodes: int) -> t
         batch_size=MAIN["batch_size"],
         learning_rate=MAIN["learning_rate"],
         seed=seed,
+        n_step=1,  # one-step TD, as the committed results were made
         policy_kwargs=dict(net_arch=[256, 256]),
     )
     start = time.time()

@@ -62,6 +62,7 @@ def agent_kwargs(name: str) -> dict[str, Any]:
     library, kwargs, _ = AGENTS[name]
     if library == "sb3_crr":
         kwargs = {key: value for key, value in preset(name).items() if key != "acting_mode"}
+        kwargs["n_step"] = 1  # one-step TD, as the committed curves were made (CRR's default is 2-step TD targets now)
     return {**kwargs, "learning_rate": LEARNING_RATE}
 
 

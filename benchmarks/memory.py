@@ -137,6 +137,8 @@ def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.N
     episode = delay + 1
     policy_kwargs: dict[str, Any] = dict(n_components=1, n_atoms=21, v_min=-1.0, v_max=1.0)
     kwargs: dict[str, Any] = dict(keywords)
+    if algorithm is CRR:
+        kwargs.update(n_step=1)  # one-step TD, as memory.csv was made (the feed-forward agents' default is 2 now)
     if window == "episode":
         kwargs.update(batch_size=args.batch, sequence_length=episode, sequence_period=episode)
     elif window:

@@ -61,8 +61,10 @@ def run(agent: str, seed: int, args: argparse.Namespace) -> dict[str, float]:
         learning_rate=MAIN["learning_rate"],
         seed=seed,
         policy_kwargs=dict(net_arch=[256, 256]),
-        # as the committed results were made: raw observations and noise-off acting (π is predict(deterministic=True))
+        # as the committed results were made: raw observations, one-step TD and noise-off acting (π is
+        # predict(deterministic=True))
         normalize_observations=False,
+        n_step=1,
         acting_mode="deterministic",
         **AGENTS[agent],
     )

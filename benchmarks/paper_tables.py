@@ -171,8 +171,9 @@ def group_presets(presets: Sequence[str]) -> list[tuple[str, tuple[tuple[str, st
         if name in BASELINE_PRESETS:
             groups[("baseline", name)] = (name, [(name, "deterministic")], {})
             continue
-        # the paper's raw observations, as the committed tables were made (CRR's default now standardises them)
-        kwargs = {"normalize_observations": False, **get_preset(name)}
+        # the paper's raw observations and one-step TD, as the committed tables were made (CRR's defaults now
+        # standardise them and take 2-step TD targets)
+        kwargs = {"normalize_observations": False, "n_step": 1, **get_preset(name)}
         mode = kwargs.pop("acting_mode", "deterministic")
         key = repr(sorted(kwargs.items()))  # a preset may hold policy_kwargs (a dict: not hashable)
         run_name = name.removesuffix("_nocwp")

@@ -40,7 +40,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "precision.md"
 RUNS = HERE / "results" / "precision_runs.jsonl"
 PRESET = "crr_binary_max"
-RECIPE = dict(batch_size=256, learning_rate=3e-4, policy_kwargs=dict(net_arch=[256, 256]))
+# n_step=1: one-step TD, as the committed results were made
+RECIPE = dict(batch_size=256, learning_rate=3e-4, n_step=1, policy_kwargs=dict(net_arch=[256, 256]))
 LOSSES = ("critic_loss", "actor_loss")
 
 

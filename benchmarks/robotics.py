@@ -43,7 +43,8 @@ def run(dataset_path: str, name: str, steps: int, seed: int, episodes: int) -> d
         learning_rate=MAIN["learning_rate"],
         seed=seed,
         policy_kwargs=dict(net_arch=[256, 256]),
-        **{"normalize_observations": False, **kwargs},  # raw observations, as the committed runs were made
+        # raw observations and one-step TD, as the committed runs were made
+        **{"normalize_observations": False, "n_step": 1, **kwargs},
     )
     start = time.time()
     model.learn(steps)

@@ -159,6 +159,7 @@ def make_crr(
         beta=BETA,
         max_weight=MAX_WEIGHT,
         n_action_samples=N_SAMPLES,
+        n_step=1,  # like d3rlpy's CRR and the plain loop: one-step TD
         target_update_interval=TARGET_INTERVAL,
         normalize_observations=False,  # like d3rlpy's CRR and the plain loop: raw observations
         policy_kwargs=dict(policy_kwargs),

@@ -74,7 +74,7 @@ def _build_model(args: argparse.Namespace) -> Any:
         learning_rate=args.learning_rate,
         on_nonfinite=args.on_nonfinite,
         normalize_observations=False if args.raw_observations else None,  # None: CRR's default
-        **({} if args.n_step is None else dict(n_step=args.n_step)),
+        n_step=args.n_step,  # None: CRR's default
         **({} if args.acting_mode is None else dict(acting_mode=args.acting_mode)),
         seed=args.seed,
         device=args.device,
@@ -285,7 +285,7 @@ def _add_train(commands: Any) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="steps of the critic's TD target (default: CRR's, one-step TD as the paper)",
+        help="steps of the critic's TD target (default: CRR's; 1: one-step TD, as the paper)",
     )
     train.add_argument("--eval-episodes", type=int, default=TRAIN_DEFAULTS["eval_episodes"])
     train.add_argument("--seed", type=int, default=0)

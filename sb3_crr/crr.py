@@ -63,6 +63,11 @@ _STATS = ("critic_loss", "actor_loss", "q_mean", "advantage_mean", "weight_mean"
 _CRITIC_STATS = ("critic_loss", "q_mean", "advantage_mean")  # meaningless when BC trains without the critic
 
 Samples = ReplayBufferSamples | DictReplayBufferSamples
+#: The critic's TD target steps for Box actions with a feed-forward policy: 2 raised CRR's returns over one-step TD
+#: on average over five dm-control tasks, 1.20x / 1.16x at 5k / 10k steps and 1.11x at 20k (6 seeds per task), no
+#: task behind beyond noise (benchmarks/results/ablations/n_step_2/); recurrent policies, Discrete actions and goal
+#: relabelling keep 1.
+DEFAULT_N_STEP = 2
 _COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 # the policy's acting settings that CRR sets from its own keywords (a policy_kwargs entry of them would be overwritten)
 _ALGORITHM_ACTING_KEYWORDS = ("acting_mode", "cwp_beta", "n_action_samples")
@@ -117,7 +122,9 @@ class CRR(OfflineAlgorithm):
     :param k_step: K of appendix A.3: with ``k_step > 1`` the advantage's Q(s, a) is replaced by the K-step return
         Σ_{i<K} γ^i r_{t+i} + γ^K mean_j Q(s_{t+K}, ã_j) (an ablation that hurts; 1 is CRR proper)
     :param n_step: n, steps of the critic's TD target: Σ_{i<n} γ^i r_{t+i} + γ^n Z(s_{t+n}, a'), a' ~ π_target,
-        stopped at the episode's end (1: one-step TD, the paper's; D4PG's ``n_step``). Feed-forward policies only
+        stopped at the episode's end (D4PG's ``n_step``; 1: one-step TD, the paper's). Feed-forward policies only.
+        None: ``DEFAULT_N_STEP`` (2) for Box actions with a feed-forward policy, where it was measured to help, and 1
+        otherwise (Discrete actions, recurrent policies, goal relabelling: ``replay_buffer_kwargs=dict(relabel=...)``)
     :param sequence_length: recurrent policies only: trained steps per window (default 40, the length of RL
         Unplugged's locomotion sequence datasets)
     :param burn_in: recurrent policies only: steps before each window that advance the LSTM states from zero
@@ -198,7 +205,7 @@ class CRR(OfflineAlgorithm):
         n_action_samples: int = 4,
         n_target_samples: int = 1,
         k_step: int = 1,
-        n_step: int = 1,
+        n_step: int | None = None,
         sequence_length: int | None = None,
         burn_in: int | None = None,
         sequence_period: int | None = None,
@@ -224,11 +231,13 @@ class CRR(OfflineAlgorithm):
             raise ValueError(f"filter must be one of {losses.FILTERS}, got {filter!r}")
         if advantage not in losses.ADVANTAGES:
             raise ValueError(f"advantage must be one of {losses.ADVANTAGES}, got {advantage!r}")
-        if k_step < 1 or n_step < 1 or n_action_samples < 1 or n_target_samples < 1:
+        if k_step < 1 or n_action_samples < 1 or n_target_samples < 1:
             raise ValueError(
-                f"k_step, n_step, n_action_samples and n_target_samples must be >= 1, got {k_step}, {n_step}, "
-                f"{n_action_samples} and {n_target_samples}"
+                f"k_step, n_action_samples and n_target_samples must be >= 1, got {k_step}, {n_action_samples} and "
+                f"{n_target_samples}"
             )
+        if n_step is not None and n_step < 1:
+            raise ValueError(f"n_step must be >= 1 (or None for the default), got {n_step}")
         if beta <= 0 or cwp_beta <= 0:
             raise ValueError(f"beta and cwp_beta must be > 0, got {beta} and {cwp_beta}")
         if max_weight <= 0:
@@ -246,7 +255,7 @@ class CRR(OfflineAlgorithm):
                 f"compile_step must be True, False or a torch.compile mode {_COMPILE_MODES}, got {compile_step!r}"
             )
         recurrent = is_recurrent(policy, self.policy_aliases)
-        if recurrent and n_step != 1:
+        if recurrent and n_step not in (None, 1):
             raise ValueError(
                 f"n_step={n_step}: the n-step TD target is built for transitions; a recurrent policy trains with "
                 "one-step TD inside its windows (drop n_step, or use a feed-forward policy)"
@@ -286,6 +295,13 @@ class CRR(OfflineAlgorithm):
         self.n_action_samples = n_action_samples
         self.n_target_samples = n_target_samples
         self.k_step = k_step
+        if n_step is None and not _init_setup_model:
+            # loading: the saved n_step replaces this, and a model saved before n_step existed trained one-step TD
+            n_step = 1
+        elif n_step is None:  # goal relabelling recomputes one-step rewards: it keeps one-step TD
+            box = isinstance(getattr(self, "action_space", None), spaces.Box)
+            relabels = (replay_buffer_kwargs or {}).get("relabel") is not None
+            n_step = DEFAULT_N_STEP if box and not recurrent and not relabels else 1
         self.n_step = n_step
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         self.compile_step = compile_step

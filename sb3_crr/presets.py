@@ -23,12 +23,14 @@ _BASE: dict[str, dict[str, Any]] = {
 #: The paper's settings where CRR's defaults differ from them or leave them open (appendix A.4.2, A.6, A.7;
 #: gradient clipping from DeepMind's reference code): Adam 1e-4, batch 1024, the LayerNorm residual networks,
 #: a 5-component mixture with unbounded means and a 1e-4 scale floor, 21 atoms on [0, 100], raw observations,
-#: one policy sample in the TD target, targets copied every 100 steps, and CWP with the component noise off.
+#: one-step TD with one policy sample in the target, targets copied every 100 steps, and CWP with the component
+#: noise off.
 PAPER_SETTINGS: dict[str, Any] = dict(
     learning_rate=1e-4,
     batch_size=1024,
     n_action_samples=4,
     n_target_samples=1,
+    n_step=1,
     beta=1.0,
     target_update_interval=100,
     tau=1.0,

@@ -82,9 +82,9 @@ def test_train_takes_the_env_from_the_datasets_metadata(files, capsys, tmp_path)
     assert status == 0 and out.startswith("Pendulum-v1: return")
     argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--raw-observations", "--save", tmp_path / "raw"]
     assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "raw.zip").normalize_observations is False
-    assert CRR.load(tmp_path / "m.zip").n_step == 1  # CRR's default: one-step TD
-    argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--n-step", "2", "--save", tmp_path / "two_step"]
-    assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "two_step.zip").n_step == 2
+    assert CRR.load(tmp_path / "m.zip").n_step == 2  # CRR's default for Box actions
+    argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--n-step", "1", "--save", tmp_path / "one_step"]
+    assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "one_step.zip").n_step == 1
 
 
 def test_train_with_a_recurrent_policy_saves_a_recurrent_model_that_evaluates(files, capsys, tmp_path):

@@ -240,7 +240,7 @@ def test_td_target_over_several_policy_samples_is_the_mean_of_the_one_sample_tar
 
 
 def test_n_target_samples_is_checked_saved_and_changes_training(env, dataset, tmp_path):
-    with pytest.raises(ValueError, match="n_target_samples must be >= 1, got 1, 1, 4 and 0"):
+    with pytest.raises(ValueError, match="n_target_samples must be >= 1, got 1, 4 and 0"):
         tiny(env, dataset, n_target_samples=0)
     model = tiny(env, dataset, n_target_samples=4).learn(20)
     model.save(tmp_path / "model")
@@ -263,7 +263,7 @@ def test_n_step_td_target_bootstraps_from_the_state_n_steps_on_and_stops_at_epis
     assert th.equal(data.next_observations, th.as_tensor(dataset.observations[[3, 5, 11]]))
     bootstrap = transition_inputs(model.policy, data, model.reward_scale).bootstrap
     assert th.allclose(bootstrap, th.tensor([0.9**3, 0.9**2, 0.0]))  # γ^k, and nothing past a terminal state
-    one_step, _, _ = tiny(env, dataset, gamma=0.9, normalize_observations=False)._step_inputs(th.tensor([0, 3, 8]))
+    one_step, _, _ = tiny(env, dataset, gamma=0.9, n_step=1, normalize_observations=False)._step_inputs(th.tensor([0, 3, 8]))
     assert th.allclose(one_step.rewards.squeeze(1), r[[0, 3, 8]])
     model.learn(5)
     model.save(tmp_path / "model")
@@ -272,3 +272,25 @@ def test_n_step_td_target_bootstraps_from_the_state_n_steps_on_and_stops_at_epis
         tiny(env, dataset, n_step=0)
     with pytest.raises(ValueError, match="n_step=3: the n-step TD target is built for transitions"):
         CRR("MlpLstmPolicy", env, dataset=dataset, n_step=3)
+
+
+def test_n_step_defaults_to_2_for_box_actions_with_a_feed_forward_policy_and_to_1_otherwise(env, dataset):
+    from test_discrete import DiscreteBandit, mostly_wrong_dataset
+
+    assert tiny(env, dataset).n_step == 2
+    assert CRR("MlpLstmPolicy", env, dataset=dataset).n_step == 1  # one-step TD inside the windows
+    assert CRR("MlpPolicy", DiscreteBandit(), dataset=mostly_wrong_dataset(64)).n_step == 1
+    assert CRR("MlpPolicy", env, dataset=dataset, n_step=1).n_step == 1
+
+
+def test_a_model_saved_without_n_step_loads_with_one_step_td_and_one_saved_with_it_keeps_it(env, dataset, tmp_path):
+    from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+
+    tiny(env, dataset, n_step=1).save(tmp_path / "model")
+    data, params, variables = load_from_zip_file(tmp_path / "model.zip")
+    del data["n_step"]  # as a model saved before the keyword existed, when every TD target was one step
+    save_to_zip_file(tmp_path / "old", data=data, params=params, pytorch_variables=variables)
+    assert CRR.load(tmp_path / "old", env=env, dataset=dataset).n_step == 1
+    assert CRR.load(tmp_path / "model", env=env, dataset=dataset).n_step == 1
+    tiny(env, dataset).save(tmp_path / "default")  # a model saved with the default keeps its 2-step targets
+    assert CRR.load(tmp_path / "default", env=env, dataset=dataset).n_step == 2

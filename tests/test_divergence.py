@@ -118,6 +118,7 @@ def test_skip_counts_exactly_the_minibatches_that_held_a_nan(data, optimizer_kwa
         batch_size=16,
         seed=0,
         on_nonfinite="skip",
+        n_step=1,  # one-step TD: the minibatches that hold the NaN are those that drew transition 11
         policy_kwargs=dict(TINY, n_atoms=1, optimizer_kwargs=optimizer_kwargs),
     )
     model.replay_buffer.rewards[11] = math.nan

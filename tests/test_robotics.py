@@ -334,6 +334,7 @@ def test_crr_relabels_goals_through_replay_buffer_kwargs_and_asks_for_the_functi
     options = dict(relabel=compute_reward, relabel_ratio=1.0)
     model = CRR("MultiInputPolicy", dataset=dataset, batch_size=8, policy_kwargs=TINY, seed=0, replay_buffer_kwargs=options)
     assert model.replay_buffer.relabel is compute_reward and model.replay_buffer.relabel_ratio == 1.0
+    assert model.n_step == 1  # relabelled rewards are one-step rewards: the default keeps one-step TD
     samples = model.replay_buffer.get(th.arange(dataset.n_transitions))
     expected = compute_reward(
         samples.next_observations["achieved_goal"].numpy(), samples.observations["desired_goal"].numpy(), {}

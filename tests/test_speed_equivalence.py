@@ -88,6 +88,7 @@ def test_optimised_step_matches_the_plain_reference(monkeypatch, policy_kwargs, 
         beta=BETA,
         max_weight=MAX_WEIGHT,
         n_action_samples=M,
+        n_step=1,  # the reference's one-step TD
         max_grad_norm=max_grad_norm,
         normalize_observations=False,  # the reference trains on raw observations
         policy_kwargs=dict(net_arch=[32, 32], **policy_kwargs),
