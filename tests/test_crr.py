@@ -278,6 +278,7 @@ def test_n_step_defaults_to_2_for_box_actions_with_a_feed_forward_policy_and_to_
     from test_discrete import DiscreteBandit, mostly_wrong_dataset
 
     assert tiny(env, dataset).n_step == 2
+    assert tiny(None, dataset).n_step == 2  # the action space from the dataset alone
     assert CRR("MlpLstmPolicy", env, dataset=dataset).n_step == 1  # one-step TD inside the windows
     assert CRR("MlpPolicy", DiscreteBandit(), dataset=mostly_wrong_dataset(64)).n_step == 1
     assert CRR("MlpPolicy", env, dataset=dataset, n_step=1).n_step == 1
