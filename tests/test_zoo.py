@@ -233,6 +233,8 @@ def test_shipped_yaml_entries_are_valid() -> None:
             policy_kwargs = eval(hyperparams["policy_kwargs"])
             if env_id in table5:
                 assert (policy_kwargs["n_atoms"], policy_kwargs["v_min"], policy_kwargs["v_max"]) == (21, 0.0, 100.0)
+            if algo == "crr":  # the paper's one-step TD, not CRR's 2-step default
+                assert hyperparams["n_step"] == 1, env_id
             assert (hyperparams["filter"] == "bc") == (algo == "bc")
     crr = yaml.safe_load((ROOT / "zoo_hyperparams" / "crr.yml").read_text())
     robotics = {env_id: entry for env_id, entry in crr.items() if env_id != "default" and "/" not in env_id}

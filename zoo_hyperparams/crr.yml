@@ -6,7 +6,7 @@
 # insert peg, humanoid run). "binary" is filter: binary + advantage: mean, "binary max" is filter: binary
 # + advantage: max, "exp" is filter: exp + advantage: mean (paper table 1).
 # Paper settings (appendix A.4.2 and DeepMind's reference code): Adam 1e-4 for actor and critic, batch 1024,
-# m = 4 action samples, beta = 1, targets copied every 100 steps, gradient norm clipped at 40,
+# m = 4 action samples, beta = 1, one-step TD (n_step: 1), targets copied every 100 steps, gradient norm clipped at 40,
 # 21 atoms on [0, 100] (policy_kwargs n_atoms / v_min / v_max), the LayerNorm residual networks
 # (net_arch: "paper"), a 5-component Gaussian mixture policy and raw observations (normalize_observations: false).
 # n_timesteps counts gradient steps (CRR never steps the env); the paper does not state its number of
@@ -27,6 +27,7 @@ default:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   policy_kwargs: "dict(net_arch='paper', n_components=5, n_atoms=21, v_min=0.0, v_max=100.0, n_critics=1)"
@@ -44,6 +45,7 @@ dm_control/cartpole-swingup-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -63,6 +65,7 @@ dm_control/finger-turn_hard-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -82,6 +85,7 @@ dm_control/walker-stand-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -101,6 +105,7 @@ dm_control/walker-walk-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -120,6 +125,7 @@ dm_control/cheetah-run-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -139,6 +145,7 @@ dm_control/fish-swim-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -158,6 +165,7 @@ dm_control/manipulator-insert_ball-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -177,6 +185,7 @@ dm_control/manipulator-insert_peg-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -196,6 +205,7 @@ dm_control/humanoid-run-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -220,6 +230,7 @@ FetchPush-v4:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32Observation
@@ -239,6 +250,7 @@ AdroitHandDoor-v1:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   reward_scale: 0.05
@@ -260,6 +272,7 @@ PointMaze_UMazeDense-v3:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32FlatObservation
@@ -279,6 +292,7 @@ FrankaKitchen-v1:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: sb3_crr.envs.Float32Observation
@@ -306,6 +320,7 @@ dm_control/CmuHumanoidRunGaps-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: null
@@ -326,6 +341,7 @@ dm_control/CmuHumanoidRunWalls-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: null
@@ -346,6 +362,7 @@ dm_control/RodentRunGaps-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: null
@@ -366,6 +383,7 @@ dm_control/RodentEscapeBowl-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: null
@@ -386,6 +404,7 @@ dm_control/RodentMazeForage-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: null
@@ -406,6 +425,7 @@ dm_control/RodentTwoTouch-v0:
   normalize_observations: false
   beta: 1.0
   n_action_samples: 4
+  n_step: 1
   target_update_interval: 100
   max_grad_norm: 40.0
   env_wrapper: null
