@@ -299,9 +299,8 @@ class CRR(OfflineAlgorithm):
             # loading: the saved n_step replaces this, and a model saved before n_step existed trained one-step TD
             n_step = 1
         elif n_step is None:  # goal relabelling recomputes one-step rewards: it keeps one-step TD
-            box = isinstance(getattr(self, "action_space", None), spaces.Box)
             relabels = (replay_buffer_kwargs or {}).get("relabel") is not None
-            n_step = DEFAULT_N_STEP if box and not recurrent and not relabels else 1
+            n_step = 1 if self.discrete or recurrent or relabels else DEFAULT_N_STEP
         self.n_step = n_step
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         self.compile_step = compile_step
