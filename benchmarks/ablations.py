@@ -47,7 +47,15 @@ BASE: dict[str, Any] = dict(
     tau=1.0,
     normalize_observations=False,
     policy_kwargs=dict(
-        net_arch=[256, 256], n_components=5, init_std=0.5, min_std=1e-4, tanh_means=False, n_atoms=21, v_min=0.0, v_max=100.0
+        net_arch=[256, 256],
+        n_components=5,
+        init_std=0.5,
+        min_std=1e-4,
+        tanh_means=False,
+        n_atoms=21,
+        v_min=0.0,
+        v_max=100.0,
+        critic_layer_norm=False,
     ),
 )
 

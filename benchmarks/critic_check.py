@@ -89,10 +89,10 @@ def run(name: str, steps: int, every: int, seed: int, batch: Any) -> list[dict[s
     common = dict(batch_size=256, learning_rate=3e-4)
     records: list[dict[str, float]] = []
     if kwargs is not None:
-        # raw observations and one-step TD, as d3rlpy's critic here and as the committed results were made
+        # raw observations, one-step TD and a plain MLP critic, as d3rlpy's critic here and as the committed results were made
         model = CRR(
-            "MlpPolicy", CARTPOLE, filter="binary", advantage="max", seed=seed, policy_kwargs=kwargs,
-            normalize_observations=False, n_step=1, **common,
+            "MlpPolicy", CARTPOLE, filter="binary", advantage="max", seed=seed,
+            policy_kwargs={"critic_layer_norm": False, **kwargs}, normalize_observations=False, n_step=1, **common,
         )  # fmt: skip
         done = 0
         for step in checkpoints:

@@ -94,11 +94,11 @@ def build(path: Path, mmap: bool, batch_size: int) -> object:
     from sb3_crr import CRR
     from sb3_crr.datasets import load_dataset
 
-    policy_kwargs = dict(net_arch=[256, 256], n_atoms=1, n_components=1)
+    policy_kwargs = dict(net_arch=[256, 256], n_atoms=1, n_components=1, critic_layer_norm=False)
     dataset = load_dataset(path, mmap=mmap)
     model = CRR(
         "MlpPolicy", None, dataset=dataset, batch_size=batch_size, seed=0, device="cpu", n_step=1, policy_kwargs=policy_kwargs
-    )  # n_step=1: one-step TD, as the committed results were made
+    )  # n_step=1, no LayerNorm torso: as the committed results were made
     model.set_logger(configure(None, []))
     return model
 

@@ -34,7 +34,7 @@ def run(filter_: str, advantage: str, steps: int, seed: int, episodes: int) -> t
         learning_rate=MAIN["learning_rate"],
         seed=seed,
         n_step=1,  # one-step TD, as the committed results were made
-        policy_kwargs=dict(net_arch=[256, 256]),
+        policy_kwargs=dict(net_arch=[256, 256], critic_layer_norm=False),  # a plain MLP critic, likewise
     )
     start = time.time()
     model.learn(steps)

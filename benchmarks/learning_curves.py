@@ -62,7 +62,10 @@ def agent_kwargs(name: str) -> dict[str, Any]:
     library, kwargs, _ = AGENTS[name]
     if library == "sb3_crr":
         kwargs = {key: value for key, value in preset(name).items() if key != "acting_mode"}
-        kwargs["n_step"] = 1  # one-step TD, as the committed curves were made (CRR's default is 2-step TD targets now)
+        # one-step TD and a plain MLP critic, as the committed curves were made (CRR's defaults are 2-step TD targets
+        # and a LayerNorm torso on the critic now)
+        kwargs["n_step"] = 1
+        kwargs["policy_kwargs"] = {"critic_layer_norm": False, **kwargs.get("policy_kwargs", {})}
     return {**kwargs, "learning_rate": LEARNING_RATE}
 
 

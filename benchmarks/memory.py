@@ -139,6 +139,7 @@ def make_agent(agent: str, delay: int, dataset: OfflineDataset, args: argparse.N
     kwargs: dict[str, Any] = dict(keywords)
     if algorithm is CRR:
         kwargs.update(n_step=1)  # one-step TD, as memory.csv was made (the feed-forward agents' default is 2 now)
+        policy_kwargs.update(critic_layer_norm=False)  # a plain MLP critic, likewise
     if window == "episode":
         kwargs.update(batch_size=args.batch, sequence_length=episode, sequence_period=episode)
     elif window:

@@ -60,7 +60,7 @@ def run(agent: str, seed: int, args: argparse.Namespace) -> dict[str, float]:
         batch_size=MAIN["batch_size"],
         learning_rate=MAIN["learning_rate"],
         seed=seed,
-        policy_kwargs=dict(net_arch=[256, 256]),
+        policy_kwargs=dict(net_arch=[256, 256], critic_layer_norm=False),  # as the committed results were made
         # as the committed results were made: raw observations, one-step TD and noise-off acting (π is
         # predict(deterministic=True))
         normalize_observations=False,

@@ -171,9 +171,10 @@ def group_presets(presets: Sequence[str]) -> list[tuple[str, tuple[tuple[str, st
         if name in BASELINE_PRESETS:
             groups[("baseline", name)] = (name, [(name, "deterministic")], {})
             continue
-        # the paper's raw observations and one-step TD, as the committed tables were made (CRR's defaults now
-        # standardise them and take 2-step TD targets)
+        # the paper's raw observations, one-step TD and plain MLP critics, as the committed tables were made (CRR's
+        # defaults now standardise them, take 2-step TD targets and put a LayerNorm torso on an MLP critic)
         kwargs = {"normalize_observations": False, "n_step": 1, **get_preset(name)}
+        kwargs["policy_kwargs"] = {"critic_layer_norm": False, **kwargs.get("policy_kwargs", {})}
         mode = kwargs.pop("acting_mode", "deterministic")
         key = repr(sorted(kwargs.items()))  # a preset may hold policy_kwargs (a dict: not hashable)
         run_name = name.removesuffix("_nocwp")

@@ -40,8 +40,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "precision.md"
 RUNS = HERE / "results" / "precision_runs.jsonl"
 PRESET = "crr_binary_max"
-# n_step=1: one-step TD, as the committed results were made
-RECIPE = dict(batch_size=256, learning_rate=3e-4, n_step=1, policy_kwargs=dict(net_arch=[256, 256]))
+# n_step=1 and a plain MLP critic: one-step TD without the LayerNorm torso, as the committed results were made
+RECIPE = dict(batch_size=256, learning_rate=3e-4, n_step=1, policy_kwargs=dict(net_arch=[256, 256], critic_layer_norm=False))
 LOSSES = ("critic_loss", "actor_loss")
 
 

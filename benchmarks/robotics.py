@@ -42,7 +42,7 @@ def run(dataset_path: str, name: str, steps: int, seed: int, episodes: int) -> d
         batch_size=MAIN["batch_size"],
         learning_rate=MAIN["learning_rate"],
         seed=seed,
-        policy_kwargs=dict(net_arch=[256, 256]),
+        policy_kwargs=dict(net_arch=[256, 256], critic_layer_norm=False),  # as the committed results were made
         # raw observations and one-step TD, as the committed runs were made
         **{"normalize_observations": False, "n_step": 1, **kwargs},
     )

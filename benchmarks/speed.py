@@ -78,8 +78,9 @@ HERE = Path(__file__).resolve().parent
 
 OBS_DIM, ACTION_DIM = 17, 6
 GAMMA, BETA, MAX_WEIGHT, N_SAMPLES, TARGET_INTERVAL, LR = 0.99, 1.0, 20.0, 4, 100, 1e-4
-LIKE_FOR_LIKE = dict(n_components=1, n_atoms=1, net_arch=[256, 256])
-PAPER_HEADS = dict(n_components=5, n_atoms=21, net_arch=[256, 256])
+# a plain MLP critic (no LayerNorm torso), like d3rlpy's and the plain loop's
+LIKE_FOR_LIKE = dict(n_components=1, n_atoms=1, net_arch=[256, 256], critic_layer_norm=False)
+PAPER_HEADS = dict(n_components=5, n_atoms=21, net_arch=[256, 256], critic_layer_norm=False)
 PAPER_NETWORKS = dict(n_components=5, n_atoms=21, net_arch="paper")
 RECURRENT = dict(n_components=1, n_atoms=1, net_arch=[256], lstm_hidden_size=256)
 HIDDEN = 256

@@ -19,6 +19,7 @@ from sb3_crr.acting import (
 )
 from sb3_crr.buffers import SequenceSamples
 from sb3_crr.distributions import MixtureDraws
+from sb3_crr.networks import PAPER
 from sb3_crr.offline import OfflineAlgorithm
 from sb3_crr.policies import (
     CnnLstmPolicy,
@@ -68,6 +69,11 @@ Samples = ReplayBufferSamples | DictReplayBufferSamples
 #: task behind beyond noise (benchmarks/results/ablations/n_step_2/); recurrent policies, Discrete actions and goal
 #: relabelling keep 1.
 DEFAULT_N_STEP = 2
+#: The critic's first layer followed by LayerNorm and tanh (``CRRPolicy``'s ``critic_layer_norm``) for Box actions
+#: with a feed-forward policy and an MLP critic: on top of 2-step TD targets it raised CRR's returns on average over
+#: five dm-control tasks, 1.09x / 1.22x at 5k / 10k steps (6 seeds) and 1.01x at 20k (3 seeds), no task behind beyond
+#: noise (benchmarks/results/ablations/critic_layer_norm_n_step_2/).
+DEFAULT_CRITIC_LAYER_NORM = True
 _COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 # the policy's acting settings that CRR sets from its own keywords (a policy_kwargs entry of them would be overwritten)
 _ALGORITHM_ACTING_KEYWORDS = ("acting_mode", "cwp_beta", "n_action_samples")
@@ -302,6 +308,9 @@ class CRR(OfflineAlgorithm):
             relabels = (replay_buffer_kwargs or {}).get("relabel") is not None
             n_step = 1 if self.discrete or recurrent or relabels else DEFAULT_N_STEP
         self.n_step = n_step
+        if _init_setup_model and "critic_layer_norm" not in self.policy_kwargs and self._default_layer_norm(recurrent):
+            # loading keeps the saved policy_kwargs: a model saved without the entry has the policy's default, none
+            self.policy_kwargs = {**self.policy_kwargs, "critic_layer_norm": DEFAULT_CRITIC_LAYER_NORM}
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         self.compile_step = compile_step
         if acting_mode is None:
@@ -316,6 +325,14 @@ class CRR(OfflineAlgorithm):
         self._critic_skipped_steps = 0  # BC steps that left the critic untrained (CWP then refuses to act); saved
         if _init_setup_model:
             self._setup_model()
+
+    def _default_layer_norm(self, recurrent: bool) -> bool:
+        """:return: whether the critic takes ``DEFAULT_CRITIC_LAYER_NORM`` when ``policy_kwargs`` leaves it out: Box actions,
+        a feed-forward ``CRRPolicy`` and an MLP critic (the paper's network has its own LayerNorm)"""
+        net_arch = self.policy_kwargs.get("net_arch")
+        critic_arch = net_arch.get("qf") if isinstance(net_arch, dict) else net_arch
+        feed_forward = isinstance(self.policy_class, type) and issubclass(self.policy_class, CRRPolicy) and not recurrent
+        return feed_forward and not self.discrete and critic_arch != PAPER
 
     def _setup_model(self) -> None:
         if isinstance(self.action_space, spaces.Discrete):  # the aliases name both families; Discrete gets its own

@@ -130,6 +130,46 @@ def test_critic_layer_norm_is_in_the_critic_only_and_survives_save_load(env, dat
         tiny(env, dataset, policy_kwargs=dict(net_arch="paper", critic_layer_norm=True))
 
 
+def critic_has_layer_norm(model):
+    return any(isinstance(m, th.nn.LayerNorm) for m in model.policy.critic.modules())
+
+
+def test_the_critic_has_a_layer_norm_torso_by_default_for_box_actions_with_a_feed_forward_mlp_critic(env, dataset):
+    from test_discrete import DiscreteBandit, mostly_wrong_dataset
+
+    model = tiny(env, dataset)
+    assert model.policy_kwargs["critic_layer_norm"] is True and critic_has_layer_norm(model)
+    assert critic_has_layer_norm(tiny(None, dataset))  # the action space from the dataset alone
+    assert not critic_has_layer_norm(tiny(env, dataset, policy_kwargs=dict(critic_layer_norm=False)))
+    for paper in ("paper", dict(pi=[8], qf="paper")):  # the paper's critic network has its own LayerNorm
+        assert "critic_layer_norm" not in tiny(env, dataset, policy_kwargs=dict(net_arch=paper)).policy_kwargs
+    recurrent = CRR("MlpLstmPolicy", env, dataset=dataset, policy_kwargs=dict(net_arch=[8], lstm_hidden_size=8))
+    assert "critic_layer_norm" not in recurrent.policy_kwargs
+    discrete = CRR("MlpPolicy", DiscreteBandit(), dataset=mostly_wrong_dataset(64))
+    assert "critic_layer_norm" not in discrete.policy_kwargs
+    caller_kwargs = dict(TINY)
+    CRR("MlpPolicy", env, dataset=dataset, policy_kwargs=caller_kwargs)
+    assert caller_kwargs == TINY  # the caller's dict stays as given
+
+
+def test_a_model_saved_without_critic_layer_norm_loads_a_plain_critic_and_the_default_survives_save_load(
+    env, dataset, tmp_path
+):
+    from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+
+    plain = tiny(env, dataset, policy_kwargs=dict(critic_layer_norm=False)).learn(5)
+    plain.save(tmp_path / "model")
+    data, params, variables = load_from_zip_file(tmp_path / "model.zip")
+    del data["policy_kwargs"]["critic_layer_norm"]  # as a model saved before the LayerNorm torso was the default
+    save_to_zip_file(tmp_path / "old", data=data, params=params, pytorch_variables=variables)
+    old = CRR.load(tmp_path / "old", env=env, dataset=dataset)
+    assert not critic_has_layer_norm(old)
+    obs = np.stack([env.observation_space.sample() for _ in range(4)])
+    assert np.array_equal(old.predict(obs, mode="deterministic")[0], plain.predict(obs, mode="deterministic")[0])
+    tiny(env, dataset).learn(5).save(tmp_path / "default")
+    assert critic_has_layer_norm(CRR.load(tmp_path / "default", env=env, dataset=dataset))
+
+
 def test_same_seed_gives_identical_parameters(env, dataset):
     first = tiny(env, dataset).learn(40)
     second = tiny(BoxEnv(), dataset).learn(40)

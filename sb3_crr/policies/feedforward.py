@@ -226,7 +226,8 @@ class CRRPolicy(OfflinePolicy):
     :param v_max: highest atom; None (the default): the paper's 100, or sized the same way
     :param n_critics: critics in the ensemble; the TD target uses the minimum
     :param critic_layer_norm: the critic's first layer is followed by LayerNorm and tanh (Acme's ``LayerNormMLP``;
-        an MLP ``net_arch`` only: the paper's network has its own LayerNorm)
+        an MLP ``net_arch`` only: the paper's network has its own LayerNorm). ``CRR`` sets it (``DEFAULT_CRITIC_LAYER_NORM``)
+        when ``policy_kwargs`` leaves it out and the critic is an MLP; a policy built on its own has none
     :param acting_mode: how ``predict(deterministic=True)`` acts, one of ``sb3_crr.acting.ACTING_MODES``
         (``predict(deterministic=False)`` samples the policy)
     :param cwp_beta: temperature of CWP's softmax over Q
