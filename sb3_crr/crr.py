@@ -163,7 +163,8 @@ class CRR(OfflineAlgorithm):
     :param replay_buffer_kwargs: options of the offline replay buffer, e.g. ``dict(relabel=env.unwrapped.compute_reward)``
         for goal relabelling (see ``OfflineAlgorithm``)
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``n_components``, ``n_atoms``, ``v_min``,
-        ``v_max``, ``n_critics``, ...)
+        ``v_max``, ``n_critics``, ``critic_layer_norm``, ...). ``critic_layer_norm`` left out: ``DEFAULT_CRITIC_LAYER_NORM``
+        (a LayerNorm torso) for Box actions with a feed-forward policy and an MLP critic, where it was measured to help
     :param tensorboard_log: log folder for TensorBoard
     :param verbose: 0 silent, 1 info, 2 debug
     :param seed: seed of the random generators
