@@ -302,16 +302,18 @@ class CRR(OfflineAlgorithm):
         self.n_action_samples = n_action_samples
         self.n_target_samples = n_target_samples
         self.k_step = k_step
-        if n_step is None and not _init_setup_model:
-            # loading: the saved n_step replaces this, and a model saved before n_step existed trained one-step TD
+        if _init_setup_model:
+            # a new model takes the defaults measured for Box actions with a feed-forward policy; loading keeps what
+            # was saved, and a model saved before these keywords existed trained one-step TD with a plain critic
+            box_feed_forward = not self.discrete and not recurrent
+            if n_step is None:  # goal relabelling recomputes one-step rewards: it keeps one-step TD
+                relabels = (replay_buffer_kwargs or {}).get("relabel") is not None
+                n_step = DEFAULT_N_STEP if box_feed_forward and not relabels else 1
+            if box_feed_forward and "critic_layer_norm" not in self.policy_kwargs and self._mlp_critic():
+                self.policy_kwargs = {**self.policy_kwargs, "critic_layer_norm": DEFAULT_CRITIC_LAYER_NORM}
+        elif n_step is None:
             n_step = 1
-        elif n_step is None:  # goal relabelling recomputes one-step rewards: it keeps one-step TD
-            relabels = (replay_buffer_kwargs or {}).get("relabel") is not None
-            n_step = 1 if self.discrete or recurrent or relabels else DEFAULT_N_STEP
         self.n_step = n_step
-        if _init_setup_model and "critic_layer_norm" not in self.policy_kwargs and self._default_layer_norm(recurrent):
-            # loading keeps the saved policy_kwargs: a model saved without the entry has the policy's default, none
-            self.policy_kwargs = {**self.policy_kwargs, "critic_layer_norm": DEFAULT_CRITIC_LAYER_NORM}
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         self.compile_step = compile_step
         if acting_mode is None:
@@ -327,13 +329,11 @@ class CRR(OfflineAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
-    def _default_layer_norm(self, recurrent: bool) -> bool:
-        """:return: whether the critic takes ``DEFAULT_CRITIC_LAYER_NORM`` when ``policy_kwargs`` leaves it out: Box actions,
-        a feed-forward ``CRRPolicy`` and an MLP critic (the paper's network has its own LayerNorm)"""
+    def _mlp_critic(self) -> bool:
+        """:return: whether the policy is a ``CRRPolicy`` whose critic is an MLP (the paper's network has its own LayerNorm)"""
         net_arch = self.policy_kwargs.get("net_arch")
         critic_arch = net_arch.get("qf") if isinstance(net_arch, dict) else net_arch
-        feed_forward = isinstance(self.policy_class, type) and issubclass(self.policy_class, CRRPolicy) and not recurrent
-        return feed_forward and not self.discrete and critic_arch != PAPER
+        return isinstance(self.policy_class, type) and issubclass(self.policy_class, CRRPolicy) and critic_arch != PAPER
 
     def _setup_model(self) -> None:
         if isinstance(self.action_space, spaces.Discrete):  # the aliases name both families; Discrete gets its own
