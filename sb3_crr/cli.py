@@ -64,6 +64,8 @@ def _build_model(args: argparse.Namespace) -> Any:
     env = args.env if args.env is not None or args.dataset is not None else CARTPOLE
     dataset = load_dataset(args.dataset, mmap=args.mmap) if args.dataset is not None else None
     dict_obs = dataset is not None and isinstance(dataset.observation_space, spaces.Dict)
+    if args.plain_critic and dataset is not None and isinstance(dataset.action_space, spaces.Discrete):
+        raise ValueError("--plain-critic: with Discrete actions the critic has no LayerNorm to leave out; drop --plain-critic")
     model = CRR(
         args.policy or ("MultiInputPolicy" if dict_obs else "MlpPolicy"),
         env,  # None: the env the dataset names
@@ -80,7 +82,12 @@ def _build_model(args: argparse.Namespace) -> Any:
         device=args.device,
         precision=args.precision,
         verbose=1,
-        policy_kwargs=dict(_MAIN["policy_kwargs"], v_min=args.v_min, v_max=args.v_max),
+        policy_kwargs=dict(
+            _MAIN["policy_kwargs"],
+            v_min=args.v_min,
+            v_max=args.v_max,
+            **(dict(critic_layer_norm=False) if args.plain_critic else {}),  # absent: CRR's default
+        ),
     )
     model.dataset_source = args.dataset  # so that `train --resume` finds it again
     return model
@@ -286,6 +293,12 @@ def _add_train(commands: Any) -> None:
         default=None,
         metavar="N",
         help="steps of the critic's TD target (default: CRR's; 1: one-step TD, as the paper)",
+    )
+    train.add_argument(
+        "--plain-critic",
+        action="store_true",
+        help="a plain MLP critic, without LayerNorm and tanh after its first layer (default for Box actions: with "
+        "them; Discrete actions' critic has no such option)",
     )
     train.add_argument("--eval-episodes", type=int, default=TRAIN_DEFAULTS["eval_episodes"])
     train.add_argument("--seed", type=int, default=0)

@@ -338,6 +338,11 @@ class CRR(OfflineAlgorithm):
     def _setup_model(self) -> None:
         if isinstance(self.action_space, spaces.Discrete):  # the aliases name both families; Discrete gets its own
             self.policy_class = _DISCRETE_POLICIES.get(self.policy_class, self.policy_class)
+            if "critic_layer_norm" in self.policy_kwargs:
+                raise ValueError(
+                    "critic_layer_norm: with Discrete actions the critic is one network over all actions, with no "
+                    "LayerNorm option; drop critic_layer_norm from policy_kwargs"
+                )
             if self.n_target_samples != 1:
                 raise ValueError(
                     f"n_target_samples={self.n_target_samples}: with Discrete actions the TD target is the exact "

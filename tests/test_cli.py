@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 from conftest import make_dataset
+from test_discrete import cartpole_dataset
 
 from sb3_crr import CRR, OfflineDataset
 from sb3_crr.cli import build_parser, main
@@ -26,6 +27,7 @@ def files(tmp_path_factory):
     )  # fmt: skip
     pendulum.save(root / "pendulum.npz")
     base.save(root / "no_env.npz")
+    cartpole_dataset(n_episodes=1).save(root / "cartpole.npz")
     (root / "damaged.npz").write_bytes((root / "pendulum.npz").read_bytes()[:300])
     (root / "damaged.zip").write_bytes(b"PK\x03\x04 not a model")
     return root
@@ -47,6 +49,7 @@ def run(argv, capsys):
         (["train", "--filter", "softmax"], "invalid choice: 'softmax'"),
         (["train", "--policy", "LstmPolicy"], "invalid choice: 'LstmPolicy'"),
         (["train", "--resume", "{root}/missing.zip"], "no such model file"),
+        (["train", "--dataset", "{root}/cartpole.npz", "--plain-critic"], "Discrete actions the critic has no LayerNorm"),
         (["evaluate", "{root}/damaged.zip", "--env", "Pendulum-v1"], "truncated or corrupt"),
         (["datasets"], "required: TOOL"),
         (["datasets", "frobnicate"], "invalid choice: 'frobnicate'"),
@@ -85,6 +88,9 @@ def test_train_takes_the_env_from_the_datasets_metadata(files, capsys, tmp_path)
     assert CRR.load(tmp_path / "m.zip").n_step == 2  # CRR's default for Box actions
     argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--n-step", "1", "--save", tmp_path / "one_step"]
     assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "one_step.zip").n_step == 1
+    assert CRR.load(tmp_path / "m.zip").policy_kwargs["critic_layer_norm"] is True  # CRR's default for Box actions
+    argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--plain-critic", "--save", tmp_path / "plain"]
+    assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "plain.zip").policy_kwargs["critic_layer_norm"] is False
 
 
 def test_train_with_a_recurrent_policy_saves_a_recurrent_model_that_evaluates(files, capsys, tmp_path):

@@ -147,6 +147,8 @@ def test_the_critic_has_a_layer_norm_torso_by_default_for_box_actions_with_a_fee
     assert "critic_layer_norm" not in recurrent.policy_kwargs
     discrete = CRR("MlpPolicy", DiscreteBandit(), dataset=mostly_wrong_dataset(64))
     assert "critic_layer_norm" not in discrete.policy_kwargs
+    with pytest.raises(ValueError, match="Discrete actions.*drop critic_layer_norm"):
+        CRR("MlpPolicy", DiscreteBandit(), dataset=mostly_wrong_dataset(64), policy_kwargs=dict(critic_layer_norm=False))
     caller_kwargs = dict(TINY)
     CRR("MlpPolicy", env, dataset=dataset, policy_kwargs=caller_kwargs)
     assert caller_kwargs == TINY  # the caller's dict stays as given
