@@ -52,6 +52,12 @@ def _build_model(args: argparse.Namespace) -> Any:
     from sb3_crr.datasets import load_dataset
 
     if args.resume:
+        given = [flag for flag, default in args.model_options.items() if getattr(args, _dest(flag)) != default]
+        if given:
+            raise ValueError(
+                f"--resume {args.resume} goes on with the checkpoint's own settings, and {', '.join(given)} would "
+                f"change them: drop {'it' if len(given) == 1 else 'them'}, or train a new model without --resume."
+            )
         model = CRR.load(args.resume, device=args.device)
         source = args.dataset or model.dataset_source or model.env_id
         if source is None:
@@ -309,7 +315,17 @@ def _add_train(commands: Any) -> None:
     )
     _add_threads(train)
     train.add_argument("--progress-bar", action="store_true")
-    train.set_defaults(run=_train)
+    # the flags that build a new model: --resume refuses them rather than ignore them
+    model_flags = [
+        "--policy", "--filter", "--advantage", "--batch-size", "--learning-rate", "--v-min", "--v-max", "--acting-mode",
+        "--on-nonfinite", "--raw-observations", "--n-step", "--plain-critic", "--seed", "--precision",
+    ]  # fmt: skip
+    train.set_defaults(run=_train, model_options={flag: train.get_default(_dest(flag)) for flag in model_flags})
+
+
+def _dest(flag: str) -> str:
+    """:return: the attribute argparse stores ``flag`` under (``--n-step``: ``n_step``)"""
+    return flag.lstrip("-").replace("-", "_")
 
 
 def _add_evaluate(commands: Any) -> None:

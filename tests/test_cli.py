@@ -121,6 +121,12 @@ def test_train_resume_from_a_checkpoint_equals_the_uninterrupted_run(files, caps
         assert th.equal(a, b)
     status, _, err = run(["train", "--resume", tmp_path / "resumed.zip", "--steps", "30"], capsys)
     assert status == 2 and "already at step 40" in err
+    # a flag that builds a new model would be lost on --resume: it is refused, naming it
+    status, _, err = run(["train", "--resume", tmp_path / "resumed.zip", "--steps", "60", "--filter", "exp"], capsys)
+    assert status == 2 and "--filter would change them" in err
+    argv = ["train", "--resume", tmp_path / "resumed.zip", "--steps", "60", "--n-step", "1", "--plain-critic"]
+    status, _, err = run(argv, capsys)
+    assert status == 2 and "--n-step, --plain-critic would change them: drop them" in err
 
 
 def test_evaluate_uses_one_torch_thread_by_default():
