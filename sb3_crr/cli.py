@@ -70,8 +70,6 @@ def _build_model(args: argparse.Namespace) -> Any:
     env = args.env if args.env is not None or args.dataset is not None else CARTPOLE
     dataset = load_dataset(args.dataset, mmap=args.mmap) if args.dataset is not None else None
     dict_obs = dataset is not None and isinstance(dataset.observation_space, spaces.Dict)
-    if args.plain_critic and dataset is not None and isinstance(dataset.action_space, spaces.Discrete):
-        raise ValueError("--plain-critic: with Discrete actions the critic has no LayerNorm to leave out; drop --plain-critic")
     model = CRR(
         args.policy or ("MultiInputPolicy" if dict_obs else "MlpPolicy"),
         env,  # None: the env the dataset names

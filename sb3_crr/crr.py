@@ -340,8 +340,8 @@ class CRR(OfflineAlgorithm):
             self.policy_class = _DISCRETE_POLICIES.get(self.policy_class, self.policy_class)
             if "critic_layer_norm" in self.policy_kwargs:
                 raise ValueError(
-                    "critic_layer_norm: with Discrete actions the critic is one network over all actions, with no "
-                    "LayerNorm option; drop critic_layer_norm from policy_kwargs"
+                    "critic_layer_norm: with Discrete actions the critic has no LayerNorm option (one network over all "
+                    "actions); drop critic_layer_norm from policy_kwargs (--plain-critic on the command line)"
                 )
             if self.n_target_samples != 1:
                 raise ValueError(
