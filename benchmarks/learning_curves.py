@@ -214,8 +214,11 @@ def ratio_table(
 Pair = tuple[tuple[str, str], tuple[str, str]]  # ((agent, mode), (agent, mode))
 
 
-def paired_table(table: Curves, tasks: Sequence[str], step: int, pairs: Sequence[Pair]) -> list[str]:
-    """Markdown lines: the difference a − b of each pair at ``step``, paired by seed when both are one agent's."""
+def difference_table(table: Curves, tasks: Sequence[str], step: int, pairs: Sequence[Pair]) -> list[str]:
+    """
+    Markdown lines: the difference a − b of each pair at ``step``, paired by seed when both are one agent's (one
+    model per seed, two acting modes), else as independent samples (two trainings per seed).
+    """
     lines = ["| task | " + " | ".join(f"{a[0]} `{a[1]}` − {b[0]} `{b[1]}`" for a, b in pairs) + " |"]
     lines.append("|---|" + "---|" * len(pairs))
     for task in tasks:
@@ -348,9 +351,10 @@ def write_report(out: pathlib.Path) -> str:
     ]
     for step in steps:
         lines += [
-            f"## Paired differences at {step // 1000}k steps (± SE; 'better'/'worse' beyond 2 SE)",
+            f"## Differences at {step // 1000}k steps (± SE, paired by seed between one agent's acting modes, "
+            "unpaired between agents; 'better'/'worse' beyond 2 SE)",
             "",
-            *paired_table(table, tasks, step, pairs),
+            *difference_table(table, tasks, step, pairs),
             "",
         ]
     for step in steps:

@@ -75,6 +75,7 @@ def test_learning_curve_ratios_and_pairs(tmp_path):
     assert "| cartpole-swingup | 240 / 200 = **1.20x** | 240 / 200 = **1.20x** |" in text
     assert "| mean ratio | 1.20x over 1 task | 1.20x over 1 task |" in text
     assert "+130 ± 6 (better)" in text  # CRR − BC: two agents' models, so the SE is unpaired: sqrt(100 / 3)
+    assert "## Differences at 5k steps (± SE, paired by seed between one agent's acting modes, unpaired between agents" in text
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
     # a longer budget run on fewer seeds: the seed count is given per budget
     longer = _row("d3rlpy_crr", "cartpole-swingup", 0, 20000, "predict", 300.0)
