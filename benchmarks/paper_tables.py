@@ -287,7 +287,8 @@ def _run(
     returns = dataset.episode_returns
     env_kwargs = dataset.metadata.get("env_kwargs") or {}  # the env the data were logged on (image size, time limit)
     eval_env = make_eval_env(spec.env_id, n_envs=protocol.n_eval_envs, seed=10_000 + spec.seed, env_kwargs=env_kwargs)
-    state = _Progress.resume(folder) if folder is not None and spec.run not in d3rlpy_baselines.D3RLPY_ALGOS else _Progress()
+    d3rlpy = spec.run in d3rlpy_baselines.D3RLPY_ALGOS
+    state = _Progress.resume(folder) if folder is not None and not d3rlpy else _Progress()
     weights = _WeightFraction(state.weights)
 
     def snapshot(step: int, model: Any) -> None:
@@ -295,15 +296,20 @@ def _run(
             return
         t0 = time.perf_counter()
         for preset, mode in spec.outputs:
-            eval_env.seed(10_000 + spec.seed + step)  # each snapshot's episodes follow from its step: resumable
-            result = evaluate(model, eval_env, protocol.n_episodes, None if mode == d3rlpy_baselines.PREDICT else mode)
+            # each snapshot's episodes, and our CRR's draws while acting, follow from its step: resumable, and a mode's
+            # returns do not depend on the modes scored before it. d3rlpy's draws stay on torch's stream as it
+            # stands: its training draws from that stream too, and its committed runs were scored that way
+            eval_env.seed(10_000 + spec.seed + step)
+            draws = None if d3rlpy else 10_000 + spec.seed + step
+            acting = None if mode == d3rlpy_baselines.PREDICT else mode
+            result = evaluate(model, eval_env, protocol.n_episodes, acting, seed=draws)
             state.snapshots.append([step, preset, mode, result.mean, result.std, len(result.returns)])
         state.eval_seconds += time.perf_counter() - t0
         wall = state.elapsed()
         for row in state.snapshots[-len(spec.outputs) :]:
             row += [round(wall, 2), round(wall - state.eval_seconds, 2)]
 
-    if spec.run in d3rlpy_baselines.D3RLPY_ALGOS:
+    if d3rlpy:
         _train_d3rlpy(spec, dataset, snapshot)
     else:
         _train_crr(spec, dataset, snapshot, state, weights, folder, on_snapshot)

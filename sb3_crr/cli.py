@@ -134,7 +134,7 @@ def _train(args: argparse.Namespace) -> int:
     result = None
     if args.eval_episodes > 0 and (env_id is not None or env_for_dataset(dataset, eval_env=True) is not None):
         eval_env = _eval_env(env_id, dataset, args.seed + 1000, flatten=not dict_obs)
-        result = evaluate(model, eval_env, n_episodes=args.eval_episodes)
+        result = evaluate(model, eval_env, n_episodes=args.eval_episodes, seed=args.seed + 1000)
         print(f"  evaluation return  {result.mean:8.1f} ± {result.std:.1f}  over {args.eval_episodes} episodes")
     elif args.eval_episodes > 0:
         print("  evaluation         skipped: the dataset names no env; pass --env ID to evaluate")
@@ -182,7 +182,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     env_id = args.env if args.env is not None or dataset is not None else (getattr(model, "env_id", None) or CARTPOLE)
     flatten = not isinstance(model.observation_space, spaces.Dict)
     env = _eval_env(env_id, dataset, args.seed, flatten, n_envs=args.n_envs, subprocess=args.subprocess)
-    result = evaluate(model, env, n_episodes=args.episodes, mode=args.mode, ref_scores=reference_scores(dataset))
+    result = evaluate(
+        model, env, n_episodes=args.episodes, mode=args.mode, ref_scores=reference_scores(dataset), seed=args.seed
+    )
     print(f"{env_id or args.dataset}: {result.summary()} ({args.mode or model.acting_mode})")
     print(f"episode returns: {np.round(result.returns, 1).tolist()}")
     if result.successes is not None:
@@ -305,7 +307,12 @@ def _add_train(commands: Any) -> None:
         "them; Discrete actions' critic has no such option)",
     )
     train.add_argument("--eval-episodes", type=int, default=TRAIN_DEFAULTS["eval_episodes"])
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the model (its minibatches and draws); the evaluation after training uses SEED + 1000",
+    )
     train.add_argument("--save", default=None, help="save the model to this path")
     train.add_argument("--device", default="auto")
     train.add_argument(
@@ -351,7 +358,9 @@ def _add_evaluate(commands: Any) -> None:
     evaluate.add_argument("--mode", default=None, choices=list(ACTING_MODES), help="acting mode (default: the model's own)")
     evaluate.add_argument("--n-envs", type=int, default=1)
     evaluate.add_argument("--subprocess", action="store_true", help="one process per env")
-    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument(
+        "--seed", type=int, default=0, help="seed of the evaluation envs and of the policy's random draws while acting"
+    )
     evaluate.add_argument("--device", default="auto")
     _add_threads(evaluate)
     evaluate.set_defaults(run=_evaluate)

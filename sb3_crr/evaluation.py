@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -141,6 +143,7 @@ def evaluate(
     n_episodes: int = 10,
     mode: str | None = None,
     ref_scores: tuple[float, float] | None = None,
+    seed: int | None = None,
 ) -> EvaluationResult:
     """
     Run ``n_episodes`` episodes and return their returns, lengths and, where the env reports it, successes.
@@ -152,6 +155,10 @@ def evaluate(
     :param mode: the acting mode (see ``sb3_crr.acting.ACTING_MODES``); None: the model's own ``acting_mode``
     :param ref_scores: ``(ref_min_score, ref_max_score)`` for the normalised score; by default the model's dataset's
         (Minari's D4RL datasets carry them), if any
+    :param seed: seed of the policy's own random draws while acting (the noise-on and CWP modes; the env's episodes
+        follow from the env's seed): they come from torch's random stream reseeded to ``seed`` inside a fork that
+        gives the caller's stream back unchanged, so the same model, env state and seed give the same returns
+        whatever ran before. None: torch's stream as it stands, as SB3's ``predict`` draws
     """
     if env is None:
         env = _dataset_eval_env(model)
@@ -159,9 +166,10 @@ def evaluate(
         env = make_eval_env(env, flatten=not isinstance(model.observation_space, spaces.Dict))
     actor = model if mode is None else _ActingIn(model, check_acting_mode(mode))
     recorder = _SuccessRecorder()
-    returns, lengths = evaluate_policy(
-        actor, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True, callback=recorder
-    )
+    with acting_draws(model, seed):
+        returns, lengths = evaluate_policy(
+            actor, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True, callback=recorder
+        )
     episode_returns = np.asarray(returns, dtype=np.float64)
     return EvaluationResult(
         episode_returns,
@@ -169,6 +177,27 @@ def evaluate(
         recorder.successes(len(episode_returns)),
         ref_scores if ref_scores is not None else reference_scores(getattr(model, "dataset", None)),
     )
+
+
+@contextlib.contextmanager
+def acting_draws(model: Any, seed: int | None) -> Iterator[None]:
+    """
+    Inside: torch's random stream (on the CPU and, for a model on a GPU, on its device) reseeded to ``seed``; after:
+    the caller's stream as it was. ``seed=None`` leaves the stream alone.
+
+    :param model: the model that acts (its ``device``, if it has one, says which GPU stream to fork)
+    :param seed: the seed of the draws inside
+    """
+    if seed is None:
+        yield
+        return
+    device = th.device(getattr(model, "device", "cpu"))
+    cuda = [device.index if device.index is not None else th.cuda.current_device()] if device.type == "cuda" else []
+    with th.random.fork_rng(devices=cuda):
+        th.default_generator.manual_seed(seed)
+        for index in cuda:
+            th.cuda.default_generators[index].manual_seed(seed)
+        yield
 
 
 def _dataset_eval_env(model: Any) -> VecEnv:
@@ -217,6 +246,8 @@ class SnapshotEvaluation(BaseCallback):
     :param n_episodes: episodes per snapshot
     :param mode: acting mode (see ``sb3_crr.acting.ACTING_MODES``); None: the model's own
     :param on_snapshot: called with the step and its ``EvaluationResult``
+    :param seed: seed of the policy's draws while acting (see ``evaluate``): a snapshot at step ``t`` draws from
+        ``seed + t``, so its returns do not depend on the snapshots before it; None: torch's stream as it stands
     """
 
     def __init__(
@@ -227,6 +258,7 @@ class SnapshotEvaluation(BaseCallback):
         mode: str | None = None,
         on_snapshot: Callable[[int, EvaluationResult], None] | None = None,
         verbose: int = 0,
+        seed: int | None = None,
     ) -> None:
         super().__init__(verbose)
         self.eval_env = eval_env
@@ -234,6 +266,7 @@ class SnapshotEvaluation(BaseCallback):
         self.n_episodes = n_episodes
         self.mode = mode
         self.on_snapshot = on_snapshot
+        self.seed = seed
         self.snapshots: list[tuple[int, EvaluationResult]] = []
 
     def _init_callback(self) -> None:
@@ -242,7 +275,8 @@ class SnapshotEvaluation(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.snapshot_interval == 0:
-            result = evaluate(self.model, self.eval_env, self.n_episodes, self.mode)
+            seed = None if self.seed is None else self.seed + self.num_timesteps
+            result = evaluate(self.model, self.eval_env, self.n_episodes, self.mode, seed=seed)
             self.snapshots.append((self.num_timesteps, result))
             self.logger.record("eval/protocol_mean_return", result.mean)
             if result.success_rate is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import pathlib
@@ -137,6 +138,15 @@ def test_local_grid_reports_a_crash_and_goes_on(pendulum_dataset: pathlib.Path, 
     assert "DatasetError" in outcomes[1]["error"] and any("failed" in line for line in lines)
     rows = report.load(tmp_path / "results.csv")
     assert [(r["task"], r["step"]) for r in rows] == [("pendulum", 2), ("pendulum", 4)]
+
+
+def test_a_modes_returns_do_not_depend_on_the_modes_scored_before_it(pendulum_dataset) -> None:
+    (spec,) = _tiny_grid(pendulum_dataset, ["crr_binary"])
+    alone = paper_tables.run_one(dataclasses.replace(spec, outputs=(("crr_binary", "cwp"),)))
+    after = paper_tables.run_one(dataclasses.replace(spec, outputs=(("a", "stochastic"), ("crr_binary", "cwp"))))
+    assert alone["error"] is None and after["error"] is None
+    cwp = [[row["mean_return"] for row in outcome["rows"] if row["mode"] == "cwp"] for outcome in (alone, after)]
+    assert len(cwp[0]) == 2 and cwp[0] == cwp[1]  # the stochastic mode's draws before it changed nothing
 
 
 def test_a_run_in_the_csv_is_not_run_again_but_a_column_it_lacks_is_named(pendulum_dataset, tmp_path) -> None:

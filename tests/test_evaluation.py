@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
-from conftest import TINY, BoxEnv
+import torch as th
+from conftest import TINY, BoxEnv, ContextualBandit, mixed_quality_dataset
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_crr import CRR
@@ -32,6 +33,43 @@ def test_evaluate_returns_per_episode_results_over_vec_envs(dataset):
     assert model.policy.acting_mode == "cwp"  # the default; evaluation names a mode; it changes nothing in the model
     with pytest.raises(ValueError, match="acting mode"):
         evaluate(model, env, n_episodes=2, mode="greedy")
+
+
+def bandit_model(seed: int = 0) -> CRR:
+    data = mixed_quality_dataset(200)
+    return CRR("MlpPolicy", ContextualBandit(), dataset=data, batch_size=16, policy_kwargs=TINY, seed=seed)
+
+
+def bandit_returns(model: CRR, mode: str, seed: int | None) -> np.ndarray:
+    """20 one-step episodes of the bandit from its env seed 0: they differ only by the policy's draws."""
+    return evaluate(model, make_vec_env(ContextualBandit, n_envs=2, seed=0), n_episodes=20, mode=mode, seed=seed).returns
+
+
+@pytest.mark.parametrize("mode", ["stochastic", "cwp", "cwp_stochastic"])
+def test_a_seeded_evaluation_repeats_its_draws_whatever_ran_before_and_gives_torchs_stream_back(mode):
+    model = bandit_model()
+    first = bandit_returns(model, mode, seed=3)
+    th.rand(5)  # the caller's stream moves on between the two evaluations
+    before = th.get_rng_state()
+    assert np.array_equal(bandit_returns(model, mode, seed=3), first)
+    assert th.equal(th.get_rng_state(), before)  # the caller's stream as it was
+    assert not np.array_equal(bandit_returns(model, mode, seed=4), first)  # the seed decides the draws
+    th.manual_seed(0)
+    unseeded = bandit_returns(model, mode, seed=None)
+    assert not th.equal(th.get_rng_state(), before)  # no seed: the draws came from torch's stream
+    th.manual_seed(0)
+    assert np.array_equal(bandit_returns(model, mode, seed=None), unseeded)
+
+
+def test_seeded_snapshots_do_not_depend_on_torchs_stream():
+    scores = []
+    for stream_seed in (0, 99):
+        model = bandit_model()  # seeds torch's stream too (SB3's set_random_seed)
+        th.manual_seed(stream_seed)  # another stream while it learns; its training draws from its own
+        callback = SnapshotEvaluation(make_vec_env(ContextualBandit, n_envs=2, seed=0), 10, 20, mode="cwp", seed=7)
+        model.learn(20, callback=callback)
+        scores.append([result.returns for _, result in callback.snapshots])
+    assert all(np.array_equal(a, b) for a, b in zip(*scores, strict=True)) and len(scores[0]) == 2
 
 
 def test_snapshot_callback_records_the_protocol(dataset):
