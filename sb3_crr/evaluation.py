@@ -192,6 +192,11 @@ def acting_draws(model: Any, seed: int | None) -> Iterator[None]:
         yield
         return
     device = th.device(getattr(model, "device", "cpu"))
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(
+            f"seed: the acting draws of a model on {device.type!r} cannot be seeded here (CPU and CUDA only); "
+            "evaluate with seed=None, or move the model to the CPU"
+        )
     cuda = [device.index if device.index is not None else th.cuda.current_device()] if device.type == "cuda" else []
     with th.random.fork_rng(devices=cuda):
         th.default_generator.manual_seed(seed)

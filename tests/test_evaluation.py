@@ -1,3 +1,5 @@
+import types
+
 import numpy as np
 import pytest
 import torch as th
@@ -5,7 +7,15 @@ from conftest import TINY, BoxEnv, ContextualBandit, mixed_quality_dataset
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_crr import CRR
-from sb3_crr.evaluation import PROTOCOLS, SnapshotEvaluation, aggregate_seeds, evaluate, normalized_score, seed_score
+from sb3_crr.evaluation import (
+    PROTOCOLS,
+    SnapshotEvaluation,
+    acting_draws,
+    aggregate_seeds,
+    evaluate,
+    normalized_score,
+    seed_score,
+)
 from sb3_crr.presets import PRESETS, preset
 
 
@@ -59,6 +69,13 @@ def test_a_seeded_evaluation_repeats_its_draws_whatever_ran_before_and_gives_tor
     assert not th.equal(th.get_rng_state(), before)  # no seed: the draws came from torch's stream
     th.manual_seed(0)
     assert np.array_equal(bandit_returns(model, mode, seed=None), unseeded)
+
+
+def test_acting_draws_on_a_device_it_cannot_seed_is_an_error_not_an_unseeded_evaluation():
+    with pytest.raises(ValueError, match="cannot be seeded"), acting_draws(types.SimpleNamespace(device=th.device("mps")), 0):
+        pass
+    with acting_draws(types.SimpleNamespace(device=th.device("mps")), None):
+        pass  # no seed: nothing to seed, on any device
 
 
 def test_seeded_snapshots_do_not_depend_on_torchs_stream():
