@@ -158,12 +158,13 @@ def evaluate(
     :param seed: seed of the policy's own random draws while acting (the noise-on and CWP modes; the env's episodes
         follow from the env's seed): they come from torch's random stream reseeded to ``seed`` inside a fork that
         gives the caller's stream back unchanged, so the same model, env state and seed give the same returns
-        whatever ran before. None: torch's stream as it stands, as SB3's ``predict`` draws
+        whatever ran before. An env made here (from an id, or the dataset's) is seeded with it too. None: torch's
+        stream as it stands, as SB3's ``predict`` draws, and an env made here unseeded
     """
     if env is None:
-        env = _dataset_eval_env(model)
+        env = _dataset_eval_env(model, seed)
     if isinstance(env, str):
-        env = make_eval_env(env, flatten=not isinstance(model.observation_space, spaces.Dict))
+        env = make_eval_env(env, seed=seed, flatten=not isinstance(model.observation_space, spaces.Dict))
     actor = model if mode is None else _ActingIn(model, check_acting_mode(mode))
     recorder = _SuccessRecorder()
     with acting_draws(model, seed):
@@ -205,12 +206,12 @@ def acting_draws(model: Any, seed: int | None) -> Iterator[None]:
         yield
 
 
-def _dataset_eval_env(model: Any) -> VecEnv:
+def _dataset_eval_env(model: Any, seed: int | None) -> VecEnv:
     dataset = getattr(model, "dataset", None)
     env = env_for_dataset(dataset, eval_env=True) if dataset is not None else None
     if env is None:
         raise ValueError("env: None, and the model has no dataset that names its env; pass env=<id, env or VecEnv>.")
-    return make_eval_env(lambda: env)
+    return make_eval_env(lambda: env, seed=seed)
 
 
 class _SuccessRecorder:

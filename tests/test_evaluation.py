@@ -1,5 +1,6 @@
 import types
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -69,6 +70,13 @@ def test_a_seeded_evaluation_repeats_its_draws_whatever_ran_before_and_gives_tor
     assert not th.equal(th.get_rng_state(), before)  # no seed: the draws came from torch's stream
     th.manual_seed(0)
     assert np.array_equal(bandit_returns(model, mode, seed=None), unseeded)
+
+
+def test_a_seeded_evaluation_in_an_env_id_seeds_the_env_it_makes():
+    gym.register("SeededEvaluationBandit-v0", entry_point=ContextualBandit)
+    model = bandit_model()
+    returns = [evaluate(model, "SeededEvaluationBandit-v0", n_episodes=8, mode="cwp", seed=seed).returns for seed in (1, 1, 2)]
+    assert np.array_equal(returns[0], returns[1]) and not np.array_equal(returns[0], returns[2])
 
 
 def test_acting_draws_on_a_device_it_cannot_seed_is_an_error_not_an_unseeded_evaluation():
