@@ -295,12 +295,13 @@ def _run(
         if protocol.snapshot_steps and step not in protocol.snapshot_steps:
             return
         t0 = time.perf_counter()
+        # each snapshot's episodes, and our CRR's draws while acting, follow from its step: resumable, and a mode's
+        # returns do not depend on the modes scored before it. d3rlpy's draws stay on torch's stream as it stands:
+        # its training draws from that stream too, and its committed runs were scored that way
+        snapshot_seed = 10_000 + spec.seed + step
+        draws = None if d3rlpy else snapshot_seed
         for preset, mode in spec.outputs:
-            # each snapshot's episodes, and our CRR's draws while acting, follow from its step: resumable, and a mode's
-            # returns do not depend on the modes scored before it. d3rlpy's draws stay on torch's stream as it
-            # stands: its training draws from that stream too, and its committed runs were scored that way
-            eval_env.seed(10_000 + spec.seed + step)
-            draws = None if d3rlpy else 10_000 + spec.seed + step
+            eval_env.seed(snapshot_seed)
             acting = None if mode == d3rlpy_baselines.PREDICT else mode
             result = evaluate(model, eval_env, protocol.n_episodes, acting, seed=draws)
             state.snapshots.append([step, preset, mode, result.mean, result.std, len(result.returns)])
