@@ -26,6 +26,8 @@ ACTING_MODES: dict[str, str] = {
     "cwp_stochastic": "Critic Weighted Policy (section 3.3): m samples of the policy with the noise on, one chosen "
     "with probability softmax(Q/beta)",
     "cwp_components": "softmax(Q/beta) over the means of all components, whatever their mixture weights",
+    "cwp_greedy": "cwp's greedy limit, no randomness: the component mean that maximises log w_k + Q(s, mu_k)/beta, the "
+    "most probable action of cwp when its candidates are many (what an exported cwp policy does)",
 }
 
 #: CRR's default acting mode for Box actions: the paper's CWP with the noise off (A.6, A.7). On our benchmark
@@ -48,6 +50,8 @@ DISCRETE_ACTING_MODES: dict[str, str] = {
     "cwp_stochastic": "Critic Weighted Policy as in section 3.3: m samples of the policy, one chosen with probability "
     "softmax(Q/beta) among them",
     "cwp_components": "the same as cwp: a categorical's components are its actions",
+    "cwp_greedy": "cwp's greedy limit, no randomness: the action of the largest Q(s, ·), whatever the policy's "
+    "probabilities (what an exported cwp policy does)",
 }
 
 _CANDIDATES: dict[str, Callable[[GaussianMixture, int], th.Tensor]] = {
@@ -55,6 +59,8 @@ _CANDIDATES: dict[str, Callable[[GaussianMixture, int], th.Tensor]] = {
     "cwp_stochastic": lambda dist, m: dist.sample(m),
     "cwp_components": lambda dist, m: dist.component_means(),
 }
+#: The modes that are another CWP mode's greedy limit.
+_GREEDY_LIMITS = {"cwp_greedy": "cwp"}
 
 
 def check_acting_mode(mode: str) -> str:
@@ -66,7 +72,7 @@ def check_acting_mode(mode: str) -> str:
 
 def needs_critic(mode: str) -> bool:
     """Whether acting ``mode`` ranks actions with the critic (the CWP modes)."""
-    return check_acting_mode(mode) in _CANDIDATES
+    return check_acting_mode(mode) in _CANDIDATES or mode in _GREEDY_LIMITS
 
 
 def cwp_candidates(
@@ -76,13 +82,13 @@ def cwp_candidates(
     The actions a CWP mode chooses among.
 
     :param dist: the policy at a batch of ``B`` states
-    :param mode: a CWP mode (:func:`needs_critic`)
+    :param mode: a CWP mode that chooses among candidates: ``"cwp"``, ``"cwp_stochastic"`` or ``"cwp_components"``
     :param clip: clips actions to the action bounds
     :param n_candidates: m, the policy samples of ``"cwp"`` and ``"cwp_stochastic"``
     :return: ``(m, B, A)`` candidates (``(K, B, A)``, the component means, for ``"cwp_components"``)
     """
-    if not needs_critic(mode):
-        raise ValueError(f"acting mode {mode!r} has no CWP candidates; CWP modes: {list(_CANDIDATES)}")
+    if check_acting_mode(mode) not in _CANDIDATES:
+        raise ValueError(f"acting mode {mode!r} has no CWP candidates; CWP modes with candidates: {list(_CANDIDATES)}")
     return clip(_CANDIDATES[mode](dist, n_candidates))
 
 
@@ -105,13 +111,14 @@ def choose_actions(
     :param n_candidates: m, the policy samples CWP chooses among
     :param beta: CWP's temperature
     :param greedy: CWP without randomness, where randomness is unwanted (an exported policy): the most probable
-        action of the CWP distribution instead of a draw from it. For ``"cwp"`` that is the limit of many candidates,
-        argmax over the components of log w_k + Q(s, mu_k)/beta (noise-free samples of the policy reweighted by
-        exp(Q/beta)); for ``"cwp_components"`` argmax_k Q(s, mu_k); ``"cwp_stochastic"`` takes the best of its
-        (random) candidates
+        action of the CWP distribution instead of a draw from it (``"cwp_greedy"`` is ``"cwp"`` with ``greedy``).
+        For ``"cwp"`` that is the limit of many candidates, argmax over the components of log w_k + Q(s, mu_k)/beta
+        (noise-free samples of the policy reweighted by exp(Q/beta)); for ``"cwp_components"`` argmax_k Q(s, mu_k);
+        ``"cwp_stochastic"`` takes the best of its (random) candidates
     :return: ``(B, A)`` actions
     """
-    check_acting_mode(mode)
+    if check_acting_mode(mode) in _GREEDY_LIMITS:
+        mode, greedy = _GREEDY_LIMITS[mode], True
     if mode == "deterministic":
         return clip(dist.mode())
     if mode == "densest":
@@ -147,10 +154,12 @@ def choose_discrete_actions(
     :param mode: one of :data:`ACTING_MODES`
     :param n_candidates: m, the policy samples ``cwp_stochastic`` chooses among
     :param beta: CWP's temperature
-    :param greedy: CWP takes the highest-valued candidate instead of sampling one
+    :param greedy: CWP takes the highest-valued candidate instead of sampling one (``"cwp_greedy"`` is ``"cwp"`` with
+        ``greedy``)
     :return: ``(B,)`` int64 actions
     """
-    check_acting_mode(mode)
+    if check_acting_mode(mode) in _GREEDY_LIMITS:
+        mode, greedy = _GREEDY_LIMITS[mode], True
     if mode in ("deterministic", "densest"):
         return dist.mode()
     if mode == "stochastic":

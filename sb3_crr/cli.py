@@ -375,7 +375,8 @@ def _add_export(commands: Any) -> None:
     export.add_argument(
         "--mode",
         default=None,
-        help="acting mode: deterministic, densest, cwp (its greedy limit) or cwp_components (default: the model's)",
+        help="acting mode: deterministic, densest, cwp (exported as its greedy limit, cwp_greedy), cwp_components or "
+        "cwp_greedy (default: the model's)",
     )
     export.set_defaults(run=_export)
 

@@ -3,9 +3,9 @@ Policy export: a file that maps observations to actions, to run where SB3 is not
 
 The exported network holds everything ``predict`` does between the observation and the action: the observation
 normaliser, image scaling, the actor (and for CWP the critic), the acting mode and the clipping to the action bounds.
-An exported policy has no randomness: the ``"cwp"`` mode becomes its greedy limit (see
-``sb3_crr.acting.choose_actions`` with ``greedy=True``), and the modes that sample (``"stochastic"``,
-``"cwp_stochastic"``) cannot be exported.
+An exported policy has no randomness: the ``"cwp"`` mode becomes its greedy limit, the ``"cwp_greedy"`` mode (see
+``sb3_crr.acting.choose_actions`` with ``greedy=True``; ``predict(obs, mode="cwp_greedy")`` acts as the file does),
+and the modes that sample (``"stochastic"``, ``"cwp_stochastic"``) cannot be exported.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from sb3_crr.acting import check_acting_mode
 
 FORMATS = ("onnx", "torchscript", "torch.export")
 SUFFIXES = {"onnx": ".onnx", "torchscript": ".pt", "torch.export": ".pt2"}
-EXPORTABLE_MODES = ("deterministic", "densest", "cwp", "cwp_components")
+EXPORTABLE_MODES = ("deterministic", "densest", "cwp", "cwp_components", "cwp_greedy")
 
 
 class ExportablePolicy(nn.Module):
@@ -41,7 +41,7 @@ class ExportablePolicy(nn.Module):
         if mode not in EXPORTABLE_MODES:
             raise ValueError(
                 f"acting mode {mode!r} samples the policy at random and cannot be exported; export one of "
-                f'{list(EXPORTABLE_MODES)} ("cwp" is exported as its greedy limit).'
+                f'{list(EXPORTABLE_MODES)} ("cwp" is exported as its greedy limit, "cwp_greedy").'
             )
         self.policy = copy.deepcopy(policy).cpu()
         self.policy.set_training_mode(False)

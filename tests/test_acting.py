@@ -54,6 +54,23 @@ def test_cwp_stochastic_candidates_carry_the_noise_and_greedy_takes_the_best():
     assert greedy.mean() > actions.mean()  # the argmax of Q over the same kind of candidates
 
 
+def test_cwp_greedy_weighs_the_mixture_weights_against_q_and_has_no_randomness():
+    dist = _two_components(8, (1.0, 0.0))  # log-weights -0.31 and -1.31
+    flat = choose_actions(dist, lambda candidates: th.zeros(candidates.shape[:2]), "cwp_greedy", _clip)
+    assert th.all(flat == -0.5)  # a critic that cannot tell the components apart: the likelier component's mean
+    assert th.all(choose_actions(dist, _q_prefers_positive, "cwp_greedy", _clip, beta=1.0) == 0.5)  # Q gap 10 > 1
+    assert th.all(choose_actions(dist, _q_prefers_positive, "cwp_greedy", _clip, beta=100.0) == -0.5)  # 0.1 < 1
+    th.manual_seed(0)
+    first = choose_actions(_two_components(512, (0.0, 0.0)), _q_prefers_positive, "cwp_greedy", _clip, beta=10.0)
+    th.manual_seed(1)
+    again = choose_actions(_two_components(512, (0.0, 0.0)), _q_prefers_positive, "cwp_greedy", _clip, beta=10.0)
+    assert th.all(first == 0.5) and th.equal(first, again)
+    th.testing.assert_close(
+        choose_actions(dist, _q_prefers_positive, "cwp_greedy", _clip, beta=3.0),
+        choose_actions(dist, _q_prefers_positive, "cwp", _clip, beta=3.0, greedy=True),
+    )
+
+
 def test_deterministic_is_the_most_likely_components_mean_and_stochastic_samples():
     dist = _two_components(512, (2.0, 0.0))
     assert th.all(choose_actions(dist, _q_prefers_positive, "deterministic", _clip) == -0.5)

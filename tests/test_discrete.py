@@ -159,6 +159,7 @@ def test_cwp_over_all_actions_and_over_policy_samples():
     among_samples = choose_discrete_actions(dist, lambda: q, "cwp_stochastic", n_candidates=4, beta=0.01)
     assert th.all(among_samples != 2) and (among_samples == 1).float().mean() > 0.5
     assert th.all(choose_discrete_actions(dist, lambda: q, "deterministic") == 0)
+    assert th.all(choose_discrete_actions(dist, lambda: q, "cwp_greedy", beta=100.0) == 2)  # argmax Q, whatever π
 
 
 @pytest.mark.parametrize(

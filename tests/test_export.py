@@ -40,6 +40,9 @@ def test_exported_cwp_is_its_greedy_limit(model, fmt, tmp_path):
         means = model.policy.actor(th.as_tensor(obs)).component_means().clamp(-1, 1).numpy()  # (K, B, A)
     np.testing.assert_allclose(run(obs), expected, atol=1e-5)
     assert np.isclose(run(obs)[None], means, atol=1e-5).all(axis=-1).any(axis=0).all()  # always a component's mean
+    np.testing.assert_allclose(run(obs), model.predict(obs, mode="cwp_greedy")[0], atol=1e-5)  # predict acts as the file
+    greedy = load_exported(export_policy(model, tmp_path / "greedy", fmt, mode="cwp_greedy"))
+    np.testing.assert_allclose(greedy(obs), expected, atol=1e-5)
 
 
 def test_sampling_modes_cannot_be_exported(model, tmp_path):
