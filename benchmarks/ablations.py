@@ -272,6 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--tasks", nargs="+", default=["cartpole-swingup", "walker-walk"])
     run.add_argument("--factors", nargs="+", default=list(FACTORS), help="names of FACTORS, or several joined by '+'")
     run.add_argument("--modes", nargs="+", default=None, help="score each model only in these acting modes (default: all)")
+    run.add_argument("--scored-at", nargs="+", type=int, default=None, help="evaluate only these snapshot steps (default: all)")
     paper_tables.add_grid_options(run, steps=10_000, out=DEFAULT_OUT)
     rep = sub.add_parser("report", help="write table.md from results.csv")
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
@@ -279,8 +280,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "run":
         if args.steps % args.snapshot_interval:
             raise SystemExit("--steps must be a multiple of --snapshot-interval")
+        scored_at = tuple(args.scored_at or ())
+        off = [step for step in scored_at if step % args.snapshot_interval or not 0 < step <= args.steps]
+        if off:
+            raise SystemExit(f"--scored-at {off}: each must be a snapshot, a multiple of --snapshot-interval up to --steps")
         protocol = paper_tables.Protocol(
-            args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, save_dir=args.save_models
+            args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, scored_at, args.save_models
         )
         tasks = [paper_tables.parse_task(task) for task in args.tasks]
         runs = make_runs(args.factors, tasks, args.seeds, protocol, args.modes)

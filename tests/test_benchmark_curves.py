@@ -134,6 +134,18 @@ def test_learning_curves_score_both_libraries_in_their_modes_at_the_chosen_steps
     assert {r["mode"] for r in rows if r["preset"] == "crr_binary_max"} == set(ACTING_MODES)
 
 
+def test_ablations_score_only_the_chosen_snapshots(pendulum_dataset, tmp_path):
+    task = f"pendulum=Pendulum-v1:{pendulum_dataset}"
+    common = ["run", "--tasks", task, "--factors", "base", "--seeds", "0", "--steps", "6", "--snapshot-interval", "2"]
+    with pytest.raises(SystemExit, match=r"--scored-at \[3\]: each must be a snapshot"):
+        ablations.main([*common, "--scored-at", "2", "3", "--out", str(tmp_path)])
+    args = ["--modes", "deterministic", "cwp_greedy", "--n-episodes", "1", "--n-eval-envs", "1", "--backend", "local"]
+    assert ablations.main([*common, *args, "--scored-at", "2", "6", "--out", str(tmp_path)]) == 0
+    rows = read_rows(tmp_path / "results.csv")
+    assert sorted({int(r["step"]) for r in rows}) == [2, 6]  # step 4 is a snapshot but is not scored
+    assert {r["mode"] for r in rows} == {"deterministic", "cwp_greedy"}
+
+
 def test_d3rlpy_noise_off_mode_is_the_squashed_mean(pendulum_dataset):
     pytest.importorskip("d3rlpy")
     import torch as th
