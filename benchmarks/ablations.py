@@ -272,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--tasks", nargs="+", default=["cartpole-swingup", "walker-walk"])
     run.add_argument("--factors", nargs="+", default=list(FACTORS), help="names of FACTORS, or several joined by '+'")
     run.add_argument("--modes", nargs="+", default=None, help="score each model only in these acting modes (default: all)")
-    run.add_argument("--scored-at", nargs="+", type=int, default=None, help="evaluate only these snapshot steps (default: all)")
+    run.add_argument("--scored-at", nargs="+", type=int, default=None, help="evaluate only these snapshots (default: all)")
     paper_tables.add_grid_options(run, steps=10_000, out=DEFAULT_OUT)
     rep = sub.add_parser("report", help="write table.md from results.csv")
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
