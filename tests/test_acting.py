@@ -54,12 +54,16 @@ def test_cwp_stochastic_candidates_carry_the_noise_and_greedy_takes_the_best():
     assert greedy.mean() > actions.mean()  # the argmax of Q over the same kind of candidates
 
 
+def _q_prefers_negative(candidates: th.Tensor) -> th.Tensor:  # Q(s, a) = -10 a
+    return -10.0 * candidates.squeeze(-1)
+
+
 def test_cwp_greedy_weighs_the_mixture_weights_against_q_and_has_no_randomness():
-    dist = _two_components(8, (1.0, 0.0))  # log-weights -0.31 and -1.31
+    dist = _two_components(8, (0.0, 1.0))  # log-weights -1.31 (mean -0.5) and -0.31 (mean +0.5)
     flat = choose_actions(dist, lambda candidates: th.zeros(candidates.shape[:2]), "cwp_greedy", _clip)
-    assert th.all(flat == -0.5)  # a critic that cannot tell the components apart: the likelier component's mean
-    assert th.all(choose_actions(dist, _q_prefers_positive, "cwp_greedy", _clip, beta=1.0) == 0.5)  # Q gap 10 > 1
-    assert th.all(choose_actions(dist, _q_prefers_positive, "cwp_greedy", _clip, beta=100.0) == -0.5)  # 0.1 < 1
+    assert th.all(flat == 0.5)  # a critic that cannot tell the components apart: the likelier component's mean
+    assert th.all(choose_actions(dist, _q_prefers_negative, "cwp_greedy", _clip, beta=1.0) == -0.5)  # Q gap 10 > 1
+    assert th.all(choose_actions(dist, _q_prefers_negative, "cwp_greedy", _clip, beta=100.0) == 0.5)  # 0.1 < 1
     th.manual_seed(0)
     first = choose_actions(_two_components(512, (0.0, 0.0)), _q_prefers_positive, "cwp_greedy", _clip, beta=10.0)
     th.manual_seed(1)
