@@ -220,19 +220,37 @@ def _export(args: argparse.Namespace) -> int:
     import pathlib
 
     from sb3_crr import CRR
-    from sb3_crr.export import export_policy
+    from sb3_crr.export import describe_inputs, export_policy
 
     model = CRR.load(args.model, device="cpu")
     out = args.out or pathlib.Path(args.model).with_suffix("")
     path = export_policy(model, out, format=args.format, mode=args.mode)
-    print(f"wrote {path} ({args.format}, acting mode {args.mode or model.acting_mode})")
+    print(
+        f"wrote {path} ({args.format}, acting mode {args.mode or model.acting_mode}; inputs: "
+        f"{describe_inputs(model.observation_space)})"
+    )
     return 0
+
+
+def _count(least: int) -> Any:
+    """An argparse ``type``: a whole number of at least ``least`` (a usage error names the option's minimum)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < least:
+            raise argparse.ArgumentTypeError(f"must be >= {least}, got {value}")
+        return value
+
+    return parse
 
 
 def _add_threads(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads",
-        type=int,
+        type=_count(0),
         default=1,
         help="torch threads (0: torch's default). One is as fast as two for these small networks and does not "
         "collapse when other processes share the cores",
@@ -264,9 +282,11 @@ def _add_train(commands: Any) -> None:
     )
     train.add_argument("--dataset", default=None, help="dataset path or Minari id (default: the embedded dataset)")
     train.add_argument("--mmap", action="store_true", help="memory-map the dataset file (larger than memory)")
-    train.add_argument("--steps", type=int, default=TRAIN_DEFAULTS["steps"], help="gradient steps in all (resumed ones too)")
+    train.add_argument(
+        "--steps", type=_count(1), default=TRAIN_DEFAULTS["steps"], help="gradient steps in all (resumed ones too)"
+    )
     train.add_argument("--resume", default=None, metavar="CHECKPOINT", help="go on from a saved model or checkpoint")
-    train.add_argument("--checkpoint-every", type=int, default=0, metavar="N", help="save a checkpoint every N steps")
+    train.add_argument("--checkpoint-every", type=_count(0), default=0, metavar="N", help="save a checkpoint every N steps")
     train.add_argument("--checkpoint-dir", default="checkpoints", help="where --checkpoint-every writes")
     train.add_argument(
         "--policy",
@@ -276,7 +296,7 @@ def _add_train(commands: Any) -> None:
     )
     train.add_argument("--filter", default=TRAIN_DEFAULTS["filter"], choices=["exp", "binary", "bc"])
     train.add_argument("--advantage", default=TRAIN_DEFAULTS["advantage"], choices=["mean", "max"])
-    train.add_argument("--batch-size", type=int, default=TRAIN_DEFAULTS["batch_size"])
+    train.add_argument("--batch-size", type=_count(1), default=TRAIN_DEFAULTS["batch_size"])
     train.add_argument("--learning-rate", type=float, default=TRAIN_DEFAULTS["learning_rate"])
     unset = (
         "default: the paper's [0, 100], or where it cannot hold them the values the rewards imply, "
@@ -306,7 +326,7 @@ def _add_train(commands: Any) -> None:
         help="a plain MLP critic, without LayerNorm and tanh after its first layer (default for Box actions: with "
         "them; Discrete actions' critic has no such option)",
     )
-    train.add_argument("--eval-episodes", type=int, default=TRAIN_DEFAULTS["eval_episodes"])
+    train.add_argument("--eval-episodes", type=_count(0), default=TRAIN_DEFAULTS["eval_episodes"])
     train.add_argument(
         "--seed",
         type=int,
@@ -353,10 +373,10 @@ def _add_evaluate(commands: Any) -> None:
         help="judge the model on this dataset (a path or id that load_dataset reads) without an env: the dataset "
         "metrics and Fitted Q Evaluation",
     )
-    evaluate.add_argument("--fqe-steps", type=int, default=10_000, help="gradient steps of FQE (with --ope)")
-    evaluate.add_argument("--episodes", type=int, default=10)
+    evaluate.add_argument("--fqe-steps", type=_count(1), default=10_000, help="gradient steps of FQE (with --ope)")
+    evaluate.add_argument("--episodes", type=_count(1), default=10)
     evaluate.add_argument("--mode", default=None, choices=list(ACTING_MODES), help="acting mode (default: the model's own)")
-    evaluate.add_argument("--n-envs", type=int, default=1)
+    evaluate.add_argument("--n-envs", type=_count(1), default=1)
     evaluate.add_argument("--subprocess", action="store_true", help="one process per env")
     evaluate.add_argument(
         "--seed", type=int, default=0, help="seed of the evaluation envs and of the policy's random draws while acting"
@@ -375,8 +395,8 @@ def _add_export(commands: Any) -> None:
     export.add_argument(
         "--mode",
         default=None,
-        help="acting mode: deterministic, densest, cwp (exported as its greedy limit, cwp_greedy), cwp_components or "
-        "cwp_greedy (default: the model's)",
+        help="acting mode: deterministic, densest, cwp (exported as its greedy limit, cwp_greedy) or cwp_greedy "
+        "(default: the model's)",
     )
     export.set_defaults(run=_export)
 

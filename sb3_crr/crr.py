@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, ClassVar, NamedTuple
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
@@ -325,7 +327,7 @@ class CRR(OfflineAlgorithm):
         # a copy: the caller's dict stays as given (it may build the next model)
         acting = dict(acting_mode=acting_mode, cwp_beta=cwp_beta, n_action_samples=n_action_samples)
         self.policy_kwargs = {**self.policy_kwargs, **acting}
-        self._critic_skipped_steps = 0  # BC steps that left the critic untrained (CWP then refuses to act); saved
+        self._critic_skipped_steps = 0  # BC's last steps that left the critic untrained (CWP then refuses); saved
         if _init_setup_model:
             self._setup_model()
 
@@ -348,6 +350,14 @@ class CRR(OfflineAlgorithm):
                     f"n_target_samples={self.n_target_samples}: with Discrete actions the TD target is the exact "
                     "expectation over π_target's actions, nothing is sampled; drop it (n_target_samples=1)"
                 )
+        space = self.action_space
+        if isinstance(space, spaces.Box) and not np.isfinite(np.r_[space.low.ravel(), space.high.ravel()]).all():
+            warnings.warn(
+                f"the action space {space} is unbounded (the dataset declares no bounds and no env gave them), so "
+                "actions are not clipped: sampled and CWP actions may leave the range of the logged ones. Pass the "
+                "env, or declare the bounds: dataclasses.replace(dataset, action_space=gymnasium.spaces.Box(low, high)).",
+                stacklevel=3,
+            )
         super()._setup_model()
         self._compiled_losses: Any = None  # torch.compile of _step_losses, built at the first step with compile_step
 
@@ -402,13 +412,24 @@ class CRR(OfflineAlgorithm):
         critic refuse a BC model whose step skipped it.
         """
         acting = mode if mode is not None else (self.acting_mode if deterministic else "stochastic")
-        if self._critic_skipped_steps and needs_critic(acting):
-            raise ValueError(
-                f"acting mode {acting!r} ranks actions with the critic, but this BC model skipped the critic for "
-                f"{self._critic_skipped_steps} gradient steps (filter='bc' trains it only when the acting mode uses "
-                "it). Act with mode='deterministic' or 'stochastic', or train with acting_mode='cwp'."
-            )
+        if needs_critic(acting):
+            self.check_critic_trained(f"acting mode {acting!r} ranks actions with the critic")
         return self.policy.predict(observation, state, episode_start, deterministic, mode=mode)
+
+    def check_critic_trained(self, use: str = "this use of the critic") -> None:
+        """
+        :param use: what needs the critic, for the message
+        :raise ValueError: this BC model's last gradient steps skipped the critic (``filter="bc"`` trains it only when
+            the acting mode uses it), so the critic does not value the policy (predict with a CWP mode, export, the
+            dataset metrics)
+        """
+        if self._critic_skipped_steps:
+            raise ValueError(
+                f"{use}, but this BC model skipped the critic for {self._critic_skipped_steps} gradient steps, its "
+                "last (filter='bc' trains it only when the acting mode uses it), so the critic does not value the "
+                "policy. Act with mode='deterministic' or 'stochastic', or train on with acting_mode='cwp' first (BC "
+                "then trains the critic as well)."
+            )
 
     def _logs_stat(self, name: str) -> bool:
         if name in _CRITIC_STATS:
@@ -453,12 +474,12 @@ class CRR(OfflineAlgorithm):
         Everything random in a step on transitions, drawn before its forward pass: the transitions at ``indices``
         with ``n_step``-step returns (the critic's TD target; 1-step when the critic is not trained), the K-step ones
         of the advantage (``k_step > 1``, else None) and the policy draws. ``sb3_crr.multirun`` stacks
-        these per model. Called once per step (alone or side by side), it also counts the steps that skip the critic.
+        these per model. Called once per step (alone or side by side), it also counts the steps since the critic last
+        trained.
         """
         assert self.replay_buffer is not None
         trains_critic = self.trains_critic
-        if not trains_critic:
-            self._critic_skipped_steps += 1
+        self._critic_skipped_steps = 0 if trains_critic else self._critic_skipped_steps + 1
         data = self.replay_buffer.get(indices, n_step=self.n_step if trains_critic else 1)
         kdata = self.replay_buffer.get(indices, n_step=self.k_step) if self.k_step > 1 and trains_critic else None
         return data, kdata, noise if noise is not None else self._draw_noise(len(indices))

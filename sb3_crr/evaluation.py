@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import numbers
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -161,6 +162,8 @@ def evaluate(
         whatever ran before. An env made here (from an id, or the dataset's) is seeded with it too. None: torch's
         stream as it stands, as SB3's ``predict`` draws, and an env made here unseeded
     """
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, numbers.Integral) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be a whole number of episodes >= 1, got {n_episodes!r}")
     if env is None:
         env = _dataset_eval_env(model, seed)
     if isinstance(env, str):

@@ -5,7 +5,12 @@ The exported network holds everything ``predict`` does between the observation a
 normaliser, image scaling, the actor (and for CWP the critic), the acting mode and the clipping to the action bounds.
 An exported policy has no randomness: the ``"cwp"`` mode becomes its greedy limit, the ``"cwp_greedy"`` mode (see
 ``sb3_crr.acting.choose_actions`` with ``greedy=True``; ``predict(obs, mode="cwp_greedy")`` acts as the file does),
-and the modes that sample (``"stochastic"``, ``"cwp_stochastic"``) cannot be exported.
+and the modes that sample (``"stochastic"``, ``"cwp_stochastic"``, ``"cwp_components"``) cannot be exported, nor can
+a recurrent policy (it acts with a state).
+
+The file takes the observations as the model's ``observation_space`` holds them: images channel-first (C, H, W),
+as SB3 gives them to its policies (``VecTransposeImage``), so an env's channel-last frames are transposed before
+the call, e.g. ``np.moveaxis(frames, -1, 1)`` for a batch. ``describe_inputs`` names each input's shape and dtype.
 """
 
 from __future__ import annotations
@@ -20,11 +25,12 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from sb3_crr.acting import check_acting_mode
+from sb3_crr.acting import check_acting_mode, needs_critic
+from sb3_crr.policies.recurrent import RecurrentCRRPolicy
 
 FORMATS = ("onnx", "torchscript", "torch.export")
 SUFFIXES = {"onnx": ".onnx", "torchscript": ".pt", "torch.export": ".pt2"}
-EXPORTABLE_MODES = ("deterministic", "densest", "cwp", "cwp_components", "cwp_greedy")
+EXPORTABLE_MODES = ("deterministic", "densest", "cwp", "cwp_greedy")
 
 
 class ExportablePolicy(nn.Module):
@@ -38,6 +44,11 @@ class ExportablePolicy(nn.Module):
     def __init__(self, policy: Any, mode: str) -> None:
         super().__init__()
         check_acting_mode(mode)
+        if isinstance(policy, RecurrentCRRPolicy):
+            raise ValueError(
+                "a recurrent policy cannot be exported: it acts with a state (its LSTM's) carried from step to step; "
+                "export a feed-forward policy, or act with predict(obs, state, episode_start)."
+            )
         if mode not in EXPORTABLE_MODES:
             raise ValueError(
                 f"acting mode {mode!r} samples the policy at random and cannot be exported; export one of "
@@ -76,6 +87,17 @@ def input_names(observation_space: spaces.Space) -> list[str]:
     return ["observation"]
 
 
+def describe_inputs(observation_space: spaces.Space) -> str:
+    """:return: each exported input's name, shape (``B``: the batch) and dtype, e.g. ``observation (B, 3, 64, 64) uint8``"""
+    subspaces = list(observation_space.spaces.values()) if isinstance(observation_space, spaces.Dict) else [observation_space]
+    described = []
+    for name, space in zip(input_names(observation_space), subspaces):
+        dtype = np.float32 if np.issubdtype(space.dtype, np.floating) else space.dtype
+        shape = ", ".join(["B", *(str(size) for size in space.shape or ())])
+        described.append(f"{name} ({shape}) {np.dtype(dtype).name}")
+    return ", ".join(described)
+
+
 def export_policy(model: Any, path: str | os.PathLike, format: str = "onnx", mode: str | None = None) -> pathlib.Path:
     """
     Write ``model``'s policy to ``path`` in ``format``; the batch dimension stays dynamic.
@@ -89,7 +111,10 @@ def export_policy(model: Any, path: str | os.PathLike, format: str = "onnx", mod
     if format not in FORMATS:
         raise ValueError(f"format must be one of {list(FORMATS)}, got {format!r}")
     policy = getattr(model, "policy", model)
-    module = ExportablePolicy(policy, mode or policy.acting_mode)
+    mode = mode or policy.acting_mode
+    if needs_critic(mode) and hasattr(model, "check_critic_trained"):  # a BC model whose critic never trained
+        model.check_critic_trained(f"acting mode {mode!r} ranks actions with the critic")
+    module = ExportablePolicy(policy, mode)
     path = pathlib.Path(path)
     if not path.suffix:
         path = path.with_suffix(SUFFIXES[format])

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import numbers
 import os
 import pathlib
@@ -185,6 +186,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         supported_action_spaces: tuple[type[spaces.Space], ...] = (spaces.Box,),
         _init_setup_model: bool = True,
     ) -> None:
+        if not _is_count(batch_size):
+            raise ValueError(f"batch_size must be a whole number of samples >= 1, got {batch_size!r}")
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
         if not 0.0 < tau <= 1.0:
@@ -201,6 +204,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         # Saved with the model (small, JSON): the env id evaluation uses when none is given (the CLI's `evaluate`)
         logged_on = dataset.metadata.get("env_id") if isinstance(dataset, OfflineDataset) else None
         self.env_id: str | None = named_env or _env_id_of(env) or logged_on
+        self.algorithm_name: str = type(self).__name__  # saved: load() names the class a file needs
         super().__init__(
             policy,
             env,
@@ -749,6 +753,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         """
         if not isinstance(path, io.IOBase):
             path = check_model_file(path)
+            _check_saved_algorithm(path, cls)
         # SB3 writes the keywords into the instance's __dict__, which a property (acting_mode) never reads: set those
         settable = {name: kwargs.pop(name) for name in list(kwargs) if isinstance(getattr(cls, name, None), property)}
         for name in settable:
@@ -814,6 +819,34 @@ def check_model_file(path: str | os.PathLike) -> pathlib.Path:
             f"{found}: not a readable saved model ({problem}); the file is truncated or corrupt (an interrupted copy?) "
             "or not written by model.save(). Load an earlier checkpoint or save the model again."
         )
+    return found
+
+
+def _is_count(value: Any) -> bool:
+    """:return: whether ``value`` is a whole number (not a bool) >= 1"""
+    return not isinstance(value, bool) and isinstance(value, numbers.Integral) and int(value) >= 1
+
+
+def _check_saved_algorithm(path: pathlib.Path, cls: type) -> None:
+    """:raise ValueError: ``path`` holds another of this package's algorithms than ``cls`` (or a subclass of it) loads."""
+    with zipfile.ZipFile(path) as archive:
+        try:
+            saved = json.loads(archive.read("data")).get("algorithm_name")
+        except (ValueError, AttributeError):  # not JSON of a dict: SB3's own load says what is wrong
+            return
+    ours = {algorithm.__name__: algorithm for algorithm in _subclasses(OfflineAlgorithm)}
+    if saved in ours and not issubclass(cls, ours[saved]):
+        raise ValueError(
+            f"{path} holds a {saved} model, which {cls.__name__}.load cannot read; load it with sb3_crr.{saved}.load."
+        )
+
+
+def _subclasses(cls: type) -> list[type]:
+    """:return: every subclass of ``cls``, at any depth"""
+    found: list[type] = []
+    direct: list[type] = cls.__subclasses__()
+    for sub in direct:
+        found += [sub, *_subclasses(sub)]
     return found
 
 

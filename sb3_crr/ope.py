@@ -93,6 +93,30 @@ def as_actor(policy: Any, deterministic: bool = True) -> Actor:
     raise TypeError(f"policy: a {type(policy).__name__} is neither an SB3 model/policy nor a function of observations.")
 
 
+def check_fits(dataset: Any, model: Any) -> None:
+    """
+    :param dataset: an ``OfflineDataset``
+    :param model: an SB3 model or policy, or a function (nothing to check)
+    :raise ValueError: the dataset's actions or observations have another shape than ``model``'s spaces (image
+        observations may be channel-last where the model's space is channel-first: its ``predict`` transposes them)
+    """
+    model_actions = getattr(model, "action_space", None)
+    if isinstance(model_actions, spaces.Box) and dataset.actions.shape[1:] != model_actions.shape:
+        raise ValueError(
+            f"dataset: actions of shape {dataset.actions.shape[1:]} per step, but the model acts in {model_actions}; "
+            "judge the model on data of its own env."
+        )
+    model_observations = getattr(model, "observation_space", None)
+    observations = dataset.observations
+    if isinstance(model_observations, spaces.Box) and isinstance(observations, np.ndarray):
+        shape = model_observations.shape
+        if observations.shape[1:] not in (shape, (*shape[1:], shape[0])):
+            raise ValueError(
+                f"dataset: observations of shape {observations.shape[1:]} per step, but the model observes "
+                f"{model_observations}; judge the model on data of its own env."
+            )
+
+
 def model_q_function(model: Any) -> QFunction:
     """
     :param model: a CRR model (its ``policy.critic`` gives Q(s, a): the minimum over the ensemble of the means)
@@ -151,6 +175,9 @@ def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096) -> dict[st
     :return: the metrics named in ``METRICS``
     """
     dataset = load_dataset(dataset)
+    if hasattr(model, "check_critic_trained"):  # a BC model whose critic skipped its last steps
+        model.check_critic_trained("the dataset metrics value the policy with the critic")
+    check_fits(dataset, model)
     act, q_function = as_actor(model), model_q_function(model)
     observations, actions = dataset.observations, dataset.actions
     rows = dataset.observation_rows()
@@ -266,6 +293,7 @@ class FQE:
         if seed is not None:
             set_random_seed(seed)
         self.dataset = load_dataset(dataset)
+        check_fits(self.dataset, policy)
         self.gamma = float(getattr(policy, "gamma", 0.99) if gamma is None else gamma)
         self.batch_size = batch_size
         self.target_update_interval = target_update_interval
@@ -316,6 +344,12 @@ class FQE:
         rows = np.arange(self.dataset.n_transitions + self.dataset.n_episodes)
         observations = self.dataset.observations
         samples = [_in_batches(lambda r: act(take_rows(observations, r)), rows, 4096) for _ in range(draws)]
+        expected = (len(rows), *self.dataset.actions.shape[1:])
+        if samples[0].shape != expected:
+            raise ValueError(
+                f"policy: gave actions of shape {samples[0].shape} for {len(rows)} observations; FQE needs {expected}, "
+                "one action of the dataset's shape per observation."
+            )
         return th.as_tensor(np.stack(samples), dtype=th.float32, device=self.device)
 
     def _q(self, critic: DistributionalCritic, obs: Any, actions: th.Tensor) -> th.Tensor:

@@ -73,3 +73,23 @@ def test_bc_without_critic_logs_no_critic_statistics(env, dataset):
     model.learn(4, log_interval=2)
     assert "train/actor_loss" in logged and "train/policy_log_std" in logged
     assert not {"train/critic_loss", "train/q_mean", "train/advantage_mean"} & set(logged)
+
+
+def test_a_bc_model_trained_on_with_cwp_trains_its_critic_and_then_acts_by_it(env, dataset):
+    model = make(env, dataset).learn(3)
+    obs = np.zeros((2, 3), np.float32)
+    model.acting_mode = "cwp"  # BC now trains the critic too
+    model.learn(5, reset_num_timesteps=False)
+    model.predict(obs, deterministic=True)  # the critic has trained since: CWP acts
+    model.acting_mode = "deterministic"
+    model.learn(2, reset_num_timesteps=False)  # the critic skips these two: it no longer values the policy
+    with pytest.raises(ValueError, match="skipped the critic for 2 gradient steps, its last"):
+        model.predict(obs, mode="cwp")
+
+
+def test_the_dataset_metrics_refuse_a_bc_model_whose_critic_skipped_its_steps(env, dataset):
+    from sb3_crr.ope import dataset_metrics
+
+    with pytest.raises(ValueError, match="the dataset metrics value the policy with the critic, but this BC model"):
+        dataset_metrics(make(env, dataset).learn(3), dataset)
+    assert set(dataset_metrics(make(env, dataset, acting_mode="cwp").learn(3), dataset)) >= {"td_error"}

@@ -10,7 +10,7 @@ import torch as th
 from conftest import make_dataset
 from test_discrete import cartpole_dataset
 
-from sb3_crr import CRR, OfflineDataset
+from sb3_crr import CRR, D4PG, OfflineDataset
 from sb3_crr.cli import build_parser, main
 from sb3_crr.headless import choose_headless_gl
 
@@ -30,6 +30,7 @@ def files(tmp_path_factory):
     cartpole_dataset(n_episodes=1).save(root / "cartpole.npz")
     (root / "damaged.npz").write_bytes((root / "pendulum.npz").read_bytes()[:300])
     (root / "damaged.zip").write_bytes(b"PK\x03\x04 not a model")
+    D4PG("MlpPolicy", None, dataset=pendulum, batch_size=8, policy_kwargs=dict(net_arch=[8])).save(root / "d4pg.zip")
     return root
 
 
@@ -56,6 +57,13 @@ def run(argv, capsys):
         (["datasets", "info", "{root}/damaged.npz"], "damaged.npz"),
         (["datasets", "info", "{root}/pendulum.npz", "--mmap"], "compressed"),
         (["bogus"], "invalid choice: 'bogus'"),
+        (["train", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
+        (["train", "--batch-size", "two"], "argument --batch-size: expected a whole number, got 'two'"),
+        (["evaluate", "{root}/d4pg.zip", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
+        (["evaluate", "{root}/d4pg.zip", "--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
+        (["evaluate", "{root}/d4pg.zip", "--threads", "-1"], "argument --threads: must be >= 0, got -1"),
+        (["evaluate", "{root}/d4pg.zip", "--env", "Pendulum-v1"], "holds a D4PG model, which CRR.load cannot read"),
+        (["export", "{root}/d4pg.zip"], "load it with sb3_crr.D4PG.load"),
     ],
 )
 def test_every_user_mistake_is_one_line_and_status_2(files, capsys, argv, words):

@@ -144,8 +144,16 @@ def test_dict_observations_against_a_box_env_is_an_error_naming_observations():
 def test_actions_outside_the_bounds_are_an_error_naming_actions():
     dataset = make_dataset()
     dataset.actions = dataset.actions * 3.0
-    with pytest.raises(DatasetError, match="actions: .*outside.*rescale_actions=True"):
+    route = r"check_spaces\(env.observation_space, env.action_space, rescale_actions=True\)"  # a call the user can make
+    with pytest.raises(DatasetError, match="actions: .*outside.*" + route):
         dataset.check_spaces(dataset.observation_space, spaces.Box(-1, 1, (2,), np.float32))
+
+
+def test_float_actions_of_one_number_per_step_are_an_error_naming_the_reshape():
+    dataset = make_dataset()
+    with pytest.raises(DatasetError, match=r"actions: shape \(\d+,\), one number per step.*actions\[:, None\]"):
+        dataclasses.replace(dataset, actions=dataset.actions[:, 0], action_space=None)
+    assert dataclasses.replace(dataset, actions=dataset.actions[:, :1], action_space=None).action_space.shape == (1,)
 
 
 def test_actions_outside_the_bounds_are_rescaled_only_when_asked():

@@ -42,6 +42,9 @@ def test_evaluate_returns_per_episode_results_over_vec_envs(dataset):
     for mode in ("deterministic", "cwp", "cwp_stochastic", "cwp_components", None):
         assert np.isfinite(evaluate(model, env, n_episodes=2, mode=mode).returns).all()
     assert model.policy.acting_mode == "cwp"  # the default; evaluation names a mode; it changes nothing in the model
+    for n_episodes in (0, -1, 1.5):
+        with pytest.raises(ValueError, match=f"n_episodes must be a whole number of episodes >= 1, got {n_episodes}"):
+            evaluate(model, env, n_episodes=n_episodes)
     with pytest.raises(ValueError, match="acting mode"):
         evaluate(model, env, n_episodes=2, mode="greedy")
 

@@ -6,7 +6,7 @@ from conftest import TINY, BoxEnv
 
 from sb3_crr import CRR, OfflineDataset
 from sb3_crr.cli import main
-from sb3_crr.export import export_policy, load_exported
+from sb3_crr.export import describe_inputs, export_policy, load_exported
 
 pytest.importorskip("onnxruntime", reason="ONNX export needs the export extra: pip install 'sb3-crr[export]'")
 
@@ -46,9 +46,49 @@ def test_exported_cwp_is_its_greedy_limit(model, fmt, tmp_path):
 
 
 def test_sampling_modes_cannot_be_exported(model, tmp_path):
-    for mode in ("stochastic", "cwp_stochastic"):
+    for mode in ("stochastic", "cwp_stochastic", "cwp_components"):  # cwp_components samples softmax(Q/beta)
         with pytest.raises(ValueError, match="cannot be exported"):
             export_policy(model, tmp_path / "policy", "torchscript", mode=mode)
+
+
+def test_a_bc_model_whose_critic_skipped_its_steps_exports_no_cwp(tmp_path):
+    from conftest import make_dataset
+
+    bc = CRR("MlpPolicy", BoxEnv(), dataset=make_dataset(), filter="bc", batch_size=16, seed=0, policy_kwargs=TINY)
+    bc.learn(3)
+    for mode in ("cwp", "cwp_greedy"):  # predict refuses them too: the critic holds its initial weights
+        with pytest.raises(ValueError, match="skipped the critic for 3 gradient steps"):
+            export_policy(bc, tmp_path / "bc", "torchscript", mode=mode)
+    obs = np.zeros((2, 3), np.float32)
+    run = load_exported(export_policy(bc, tmp_path / "bc", "torchscript", mode="deterministic"))  # needs no critic
+    np.testing.assert_allclose(run(obs), bc.predict(obs, mode="deterministic")[0], atol=1e-5)
+
+
+def test_a_recurrent_policy_cannot_be_exported_and_the_error_says_why(tmp_path):
+    from conftest import make_dataset
+
+    recurrent = CRR(
+        "MlpLstmPolicy", BoxEnv(), dataset=make_dataset(), batch_size=4, sequence_length=3, seed=0,
+        policy_kwargs=dict(net_arch=[8], lstm_hidden_size=4),
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="a recurrent policy cannot be exported: it acts with a state"):
+        export_policy(recurrent, tmp_path / "recurrent", "torchscript", mode="deterministic")
+
+
+def test_an_image_policy_takes_channel_first_frames_as_its_observation_space_says(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 6
+    dataset = OfflineDataset(
+        rng.integers(0, 255, (n + 1, 36, 36, 3), dtype=np.uint8), rng.uniform(-1, 1, (n, 1)).astype(np.float32),
+        rng.random(n), np.zeros(n, bool), np.r_[np.zeros(n - 1, bool), True],
+        observation_space=gym.spaces.Box(0, 255, (36, 36, 3), np.uint8), action_space=gym.spaces.Box(-1, 1, (1,)),
+    )  # fmt: skip
+    policy_kwargs = dict(net_arch=[8], features_extractor_kwargs=dict(features_dim=8))
+    model = CRR("CnnPolicy", None, dataset=dataset, batch_size=4, seed=0, policy_kwargs=policy_kwargs).learn(2)
+    assert describe_inputs(model.observation_space) == "observation (B, 3, 36, 36) uint8"
+    frames = dataset.observations[:3]  # channel-last, as the env renders them and predict takes them
+    run = load_exported(export_policy(model, tmp_path / "camera", "torchscript", mode="deterministic"))
+    np.testing.assert_allclose(run(np.moveaxis(frames, -1, 1)), model.predict(frames, mode="deterministic")[0], atol=1e-5)
 
 
 def test_dict_observations_export_one_input_per_key(tmp_path):
@@ -76,7 +116,8 @@ def test_dict_observations_export_one_input_per_key(tmp_path):
 def test_cli_export_writes_a_runnable_file(model, tmp_path, capsys):
     model.save(tmp_path / "model")
     main(["export", str(tmp_path / "model.zip"), "--format", "torchscript", "--mode", "deterministic"])
-    assert "wrote" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "wrote" in out and "inputs: observation (B, 3) float32" in out  # what the file takes
     obs = np.zeros((2, 3), np.float32)
     np.testing.assert_allclose(
         load_exported(tmp_path / "model.pt")(obs), model.predict(obs, mode="deterministic")[0], atol=1e-5

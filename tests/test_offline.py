@@ -1,3 +1,6 @@
+import dataclasses
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -38,6 +41,31 @@ def test_the_datasets_own_env_is_made_when_its_metadata_names_one():
 def test_no_env_and_no_dataset_is_a_clear_error():
     with pytest.raises(ValueError, match="needs an env or a dataset"):
         CRR("MlpPolicy", None)
+
+
+def test_a_batch_size_below_one_is_a_clear_error(dataset):
+    for batch_size in (0, -4, 2.5):
+        with pytest.raises(ValueError, match=f"batch_size must be a whole number of samples >= 1, got {batch_size}"):
+            CRR("MlpPolicy", None, dataset=dataset, batch_size=batch_size, policy_kwargs=TINY)
+
+
+def test_data_without_action_bounds_warns_that_actions_are_not_clipped(dataset):
+    with pytest.warns(UserWarning, match=r"is unbounded .* so actions are not clipped"):
+        CRR("MlpPolicy", None, dataset=dataset, policy_kwargs=TINY)  # arrays alone: Box(-inf, inf)
+    bounded = dataclasses.replace(dataset, action_space=gym.spaces.Box(-1, 1, (1,), np.float32))  # the fix it names
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*unbounded")
+        CRR("MlpPolicy", None, dataset=bounded, policy_kwargs=TINY)
+
+
+def test_loading_another_algorithms_file_names_the_class_that_loads_it(dataset, tmp_path):
+    from sb3_crr import D4PG
+
+    bounded = dataclasses.replace(dataset, action_space=gym.spaces.Box(-1, 1, (1,), np.float32))
+    D4PG("MlpPolicy", None, dataset=bounded, batch_size=8, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "d4pg")
+    with pytest.raises(ValueError, match=r"holds a D4PG model, which CRR.load cannot read; load it with sb3_crr.D4PG.load"):
+        CRR.load(tmp_path / "d4pg.zip")
+    assert isinstance(D4PG.load(tmp_path / "d4pg.zip"), D4PG)
 
 
 def test_channel_last_image_data_without_env_gets_sb3s_channel_first_space():

@@ -125,6 +125,23 @@ def test_fqe_rejects_a_policy_it_cannot_call() -> None:
         FQE(object(), make_dataset())
 
 
+def test_fqe_rejects_a_policy_whose_actions_have_another_shape_than_the_datasets() -> None:
+    dataset = make_dataset()
+    with pytest.raises(ValueError, match=r"policy: gave actions of shape \(\d+,\) .* FQE needs \(\d+, 1\)"):
+        FQE(lambda obs: np.zeros(len(obs), np.float32), dataset)  # (B,) where the dataset's actions are (B, 1)
+
+
+def test_the_offline_evaluation_tools_reject_data_of_another_shape_than_the_models() -> None:
+    model = CRR("MlpPolicy", BoxEnv(), dataset=make_dataset(), batch_size=16, seed=0, policy_kwargs=TINY)
+    two_actions = make_dataset(action_dim=2)
+    with pytest.raises(ValueError, match=r"dataset: actions of shape \(2,\) per step, but the model acts in Box"):
+        dataset_metrics(model, two_actions)
+    with pytest.raises(ValueError, match=r"dataset: actions of shape \(2,\) per step"):
+        FQE(model, two_actions)
+    with pytest.raises(ValueError, match=r"dataset: observations of shape \(4,\) per step, but the model observes"):
+        dataset_metrics(model, make_dataset(obs_dim=4))
+
+
 # ---------------------------------------------------------------------- split
 def test_split_keeps_whole_episodes_and_is_deterministic_given_the_seed() -> None:
     dataset = make_dataset(n_episodes=10, length=5)

@@ -164,7 +164,9 @@ def check_fit(name: str, array: np.ndarray, space: spaces.Space, whose: str, out
         return True
     if name == "actions" and outside == "raise":
         raise DatasetError(
-            f"actions: {where}; pass rescale_actions=True to map the data's range linearly onto the bounds, or fix the data."
+            f"actions: {where}; fix the data, or rescale it first: "
+            "dataset.check_spaces(env.observation_space, env.action_space, rescale_actions=True) maps the data's range "
+            "linearly onto the bounds (an OfflineDataset from sb3_crr.datasets.load_dataset, then CRR(..., dataset=dataset))."
         )
     fix = (
         "check that the data was logged on this env with its preprocessing"

@@ -89,6 +89,11 @@ class OfflineDataset:
             self.observation_space = _infer_space(self.observations)
         if self.action_space is None:
             self.action_space = _infer_space(self.actions)
+        if isinstance(self.action_space, spaces.Box) and self.action_space.shape == ():
+            raise DatasetError(
+                f"actions: shape {self.actions.shape}, one number per step, but a continuous action is a vector; pass "
+                "shape (N, action_dim), e.g. actions[:, None] for one action dimension (or integers for Discrete actions)."
+            )
         if declared:  # a file's declared spaces must describe its data (actions outside a Box warn: see check_spaces)
             self._check_against(self.observation_space, self.action_space, "the dataset's declared", "warn")
 
