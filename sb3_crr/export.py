@@ -16,6 +16,7 @@ the call, e.g. ``np.moveaxis(frames, -1, 1)`` for a batch. ``describe_inputs`` n
 from __future__ import annotations
 
 import copy
+import json
 import os
 import pathlib
 from typing import Any
@@ -31,6 +32,8 @@ from sb3_crr.policies.recurrent import RecurrentCRRPolicy
 FORMATS = ("onnx", "torchscript", "torch.export")
 SUFFIXES = {"onnx": ".onnx", "torchscript": ".pt", "torch.export": ".pt2"}
 EXPORTABLE_MODES = ("deterministic", "densest", "cwp", "cwp_greedy")
+#: the TorchScript and torch.export files' record of their inputs: [[name, shape without the batch, dtype], ...]
+INPUTS_FILE = "sb3_crr_inputs.json"
 
 
 class ExportablePolicy(nn.Module):
@@ -87,15 +90,23 @@ def input_names(observation_space: spaces.Space) -> list[str]:
     return ["observation"]
 
 
-def describe_inputs(observation_space: spaces.Space) -> str:
-    """:return: each exported input's name, shape (``B``: the batch) and dtype, e.g. ``observation (B, 3, 64, 64) uint8``"""
+def input_specs(observation_space: spaces.Space) -> list[tuple[str, tuple[int, ...], str]]:
+    """:return: each exported input's name, shape of one observation (without the batch) and dtype name"""
     subspaces = list(observation_space.spaces.values()) if isinstance(observation_space, spaces.Dict) else [observation_space]
-    described = []
+    specs = []
     for name, space in zip(input_names(observation_space), subspaces):
         dtype = np.float32 if np.issubdtype(space.dtype, np.floating) else space.dtype
-        shape = ", ".join(["B", *(str(size) for size in space.shape or ())])
-        described.append(f"{name} ({shape}) {np.dtype(dtype).name}")
-    return ", ".join(described)
+        specs.append((name, tuple(space.shape or ()), np.dtype(dtype).name))
+    return specs
+
+
+def _describe(specs: list[tuple[str, tuple[int, ...], str]]) -> str:
+    return ", ".join(f"{name} ({', '.join(['B', *(str(size) for size in shape)])}) {dtype}" for name, shape, dtype in specs)
+
+
+def describe_inputs(observation_space: spaces.Space) -> str:
+    """:return: each exported input's name, shape (``B``: the batch) and dtype, e.g. ``observation (B, 3, 64, 64) uint8``"""
+    return _describe(input_specs(observation_space))
 
 
 def export_policy(model: Any, path: str | os.PathLike, format: str = "onnx", mode: str | None = None) -> pathlib.Path:
@@ -120,11 +131,12 @@ def export_policy(model: Any, path: str | os.PathLike, format: str = "onnx", mod
         path = path.with_suffix(SUFFIXES[format])
     path.parent.mkdir(parents=True, exist_ok=True)
     example = example_observation(policy.observation_space, batch=2)
+    inputs = {INPUTS_FILE: json.dumps(input_specs(policy.observation_space))}  # ONNX files declare their inputs' shapes
     with th.no_grad():
         if format == "torchscript":
-            th.jit.save(th.jit.trace(module, example), str(path))
+            th.jit.save(th.jit.trace(module, example), str(path), _extra_files=inputs)
         elif format == "torch.export":
-            th.export.save(_torch_export(module, example), str(path))
+            th.export.save(_torch_export(module, example), str(path), extra_files=inputs)
         else:
             _onnx_export(module, example, policy.observation_space, path)
     return path
@@ -169,6 +181,10 @@ def load_exported(path: str | os.PathLike) -> Any:
     """
     Load an exported policy as a callable ``f(*observations: np.ndarray) -> np.ndarray`` (onnxruntime for ONNX).
 
+    The callable takes one array per input (see :func:`describe_inputs`), either a batch ``(B, *shape)`` and returns
+    ``(B, *action_shape)``, or a single observation ``shape`` and returns one action, as ``predict`` does. An array of
+    any other shape, or the wrong number of arrays, is refused with the shapes the file takes.
+
     :param path: a file written by :func:`export_policy`
     """
     path = pathlib.Path(path)
@@ -176,18 +192,58 @@ def load_exported(path: str | os.PathLike) -> Any:
         import onnxruntime
 
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        inputs = [(node.name, _ONNX_DTYPES.get(node.type)) for node in session.get_inputs()]
+        nodes = session.get_inputs()
+        dtypes = [_ONNX_DTYPES.get(node.type) for node in nodes]
+        specs = [
+            (node.name, tuple(node.shape[1:]), np.dtype(dtype).name if dtype else node.type)
+            for node, dtype in zip(nodes, dtypes)
+        ]
 
-        def run(*obs: np.ndarray) -> np.ndarray:
+        def run_batch(obs: list[np.ndarray]) -> np.ndarray:
             # each input in the dtype the graph declares (float64 observations as float32), as the TorchScript path does
-            feed = {name: np.asarray(o, dtype=dtype) if dtype else np.asarray(o) for (name, dtype), o in zip(inputs, obs)}
+            feed = {node.name: np.asarray(o, dtype=dtype) if dtype else o for node, dtype, o in zip(nodes, dtypes, obs)}
             return session.run(None, feed)[0]
 
-        return run
-    module = th.export.load(str(path)).module() if path.suffix == ".pt2" else th.jit.load(str(path))
+        return _checked(run_batch, specs, path)
+    extra: dict[str, Any] = {INPUTS_FILE: ""}
+    if path.suffix == ".pt2":
+        module = th.export.load(str(path), extra_files=extra).module()
+    else:
+        module = th.jit.load(str(path), _extra_files=extra)
+    recorded = extra[INPUTS_FILE]  # empty in a file written before the inputs were recorded: no check then
+    specs = [(name, tuple(shape), dtype) for name, shape, dtype in json.loads(recorded)] if recorded else None
 
     def as_input(obs: np.ndarray) -> th.Tensor:  # float observations as float32, what the policy computes in
-        array = np.asarray(obs)
-        return th.as_tensor(array, dtype=th.float32 if np.issubdtype(array.dtype, np.floating) else None)
+        return th.as_tensor(obs, dtype=th.float32 if np.issubdtype(obs.dtype, np.floating) else None)
 
-    return lambda *obs: module(*(as_input(o) for o in obs)).detach().numpy()
+    def run_module(obs: list[np.ndarray]) -> np.ndarray:
+        return module(*(as_input(o) for o in obs)).detach().numpy()
+
+    return _checked(run_module, specs, path)
+
+
+def _checked(run_batch: Any, specs: list[tuple[str, tuple[int, ...], str]] | None, path: pathlib.Path) -> Any:
+    """``run_batch`` behind the checks of the inputs' count and shapes, taking a single observation as a batch of one."""
+
+    def run(*observations: Any) -> np.ndarray:
+        obs = [np.asarray(o) for o in observations]
+        if specs is None:
+            return run_batch(obs)
+        takes = f"{path.name} takes {_describe(specs)} (B: the batch; one observation without it)"
+        if len(obs) != len(specs):
+            raise ValueError(f"got {len(obs)} observation arrays; {takes}, one array per input in that order")
+        single = [o.shape == shape for o, (_, shape, _) in zip(obs, specs)]
+        batched = [o.shape[1:] == shape and o.ndim == len(shape) + 1 for o, (_, shape, _) in zip(obs, specs)]
+        for o, (name, shape, _), one, many in zip(obs, specs, single, batched):
+            if not (one or many):
+                hint = " (images channel-first: np.moveaxis(frames, -1, 1) for a batch)" if len(shape) == 3 else ""
+                raise ValueError(f"{name} has shape {o.shape}; {takes}{hint}")
+        if all(single):
+            return run_batch([o[None] for o in obs])[0]
+        if not all(batched):
+            raise ValueError(f"the inputs mix single observations and batches ({[o.shape for o in obs]}); {takes}")
+        if len({o.shape[0] for o in obs}) > 1:
+            raise ValueError(f"the inputs' batches differ in size ({[len(o) for o in obs]}); {takes}")
+        return run_batch(obs)
+
+    return run

@@ -29,6 +29,18 @@ def test_exported_deterministic_policy_gives_predicts_actions(model, fmt, tmp_pa
     np.testing.assert_allclose(run(obs), expected, atol=1e-5)
     np.testing.assert_allclose(run(obs[:1]), expected[:1], atol=1e-5)  # the batch dimension is dynamic
     np.testing.assert_allclose(run(obs.astype(np.float64)), expected, atol=1e-5)  # float64 observations, as predict takes
+    np.testing.assert_allclose(run(obs[0]), expected[0], atol=1e-5)  # one observation, one action, as predict gives
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript", "torch.export"])
+def test_an_exported_policy_refuses_observations_of_the_wrong_shape_or_count_naming_what_it_takes(model, fmt, tmp_path):
+    run = load_exported(export_policy(model, tmp_path / "policy", fmt, mode="deterministic"))
+    with pytest.raises(ValueError, match=r"observation has shape \(2, 4\); policy\.\w+ takes observation \(B, 3\) float32"):
+        run(np.zeros((2, 4), np.float32))
+    with pytest.raises(ValueError, match=r"observation has shape \(1, 2, 3\)"):
+        run(np.zeros((1, 2, 3), np.float32))
+    with pytest.raises(ValueError, match="got 2 observation arrays; .* one array per input"):
+        run(np.zeros((2, 3), np.float32), np.zeros((2, 3), np.float32))
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
@@ -89,6 +101,8 @@ def test_an_image_policy_takes_channel_first_frames_as_its_observation_space_say
     frames = dataset.observations[:3]  # channel-last, as the env renders them and predict takes them
     run = load_exported(export_policy(model, tmp_path / "camera", "torchscript", mode="deterministic"))
     np.testing.assert_allclose(run(np.moveaxis(frames, -1, 1)), model.predict(frames, mode="deterministic")[0], atol=1e-5)
+    with pytest.raises(ValueError, match=r"\(3, 36, 36, 3\); camera\.pt takes .*np\.moveaxis\(frames, -1, 1\)"):
+        run(frames)  # channel-last frames: refused, with the fix
 
 
 def test_dict_observations_export_one_input_per_key(tmp_path):
@@ -111,6 +125,13 @@ def test_dict_observations_export_one_input_per_key(tmp_path):
     obs = {key: value[:5] for key, value in dataset.observations.items()}
     expected, _ = model.predict(obs, mode="deterministic")
     np.testing.assert_allclose(run(*(obs[key] for key in space.spaces)), expected, atol=1e-5)
+    np.testing.assert_allclose(run(*(obs[key][0] for key in space.spaces)), expected[0], atol=1e-5)  # one observation
+    with pytest.raises(ValueError, match="mix single observations and batches"):
+        run(obs["goal"][0], obs["position"])
+    with pytest.raises(ValueError, match=r"batches differ in size \(\[5, 4\]\)"):
+        run(obs["goal"], obs["position"][:4])
+    with pytest.raises(ValueError, match=r"goal has shape \(5, 2\); policy\.onnx takes goal \(B, 3\) float32, position"):
+        run(obs["position"], obs["goal"])  # the space's key order, not the dataset's
 
 
 def test_cli_export_writes_a_runnable_file(model, tmp_path, capsys):
