@@ -194,7 +194,7 @@ def load_exported(path: str | os.PathLike) -> Any:
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         nodes = session.get_inputs()
         dtypes = [_ONNX_DTYPES.get(node.type) for node in nodes]
-        specs = [
+        declared = [
             (node.name, tuple(node.shape[1:]), np.dtype(dtype).name if dtype else node.type)
             for node, dtype in zip(nodes, dtypes)
         ]
@@ -204,7 +204,7 @@ def load_exported(path: str | os.PathLike) -> Any:
             feed = {node.name: np.asarray(o, dtype=dtype) if dtype else o for node, dtype, o in zip(nodes, dtypes, obs)}
             return session.run(None, feed)[0]
 
-        return _checked(run_batch, specs, path)
+        return _checked(run_batch, declared, path)
     extra: dict[str, Any] = {INPUTS_FILE: ""}
     if path.suffix == ".pt2":
         module = th.export.load(str(path), extra_files=extra).module()
