@@ -13,7 +13,7 @@ import functools
 import sys
 import time
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 import torch as th
@@ -21,9 +21,6 @@ import torch as th
 from sb3_crr.acting import ACTING_MODES
 from sb3_crr.precision import PRECISIONS
 from sb3_crr.presets import MAIN_EVAL_EPISODES, MAIN_STEPS, preset
-
-if TYPE_CHECKING:
-    from sb3_crr import CRR
 
 CARTPOLE = "dm_control/cartpole-swingup-v0"
 
@@ -167,13 +164,13 @@ def _eval_env(env_id: str | None, dataset: Any, seed: int, flatten: bool, n_envs
 def _evaluate(args: argparse.Namespace) -> int:
     from gymnasium import spaces
 
-    from sb3_crr import CRR
     from sb3_crr.datasets import load_dataset
     from sb3_crr.evaluation import evaluate, reference_scores
+    from sb3_crr.offline import load_model
 
     if args.threads:
         th.set_num_threads(args.threads)
-    model = CRR.load(args.model, device=args.device)
+    model = load_model(args.model, device=args.device)  # CRR, or the baseline the file names
     if args.ope is not None:
         _judge_on_dataset(model, args)
         if args.env is None and args.dataset is None:
@@ -185,14 +182,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     result = evaluate(
         model, env, n_episodes=args.episodes, mode=args.mode, ref_scores=reference_scores(dataset), seed=args.seed
     )
-    print(f"{env_id or args.dataset}: {result.summary()} ({args.mode or model.acting_mode})")
+    print(f"{env_id or args.dataset}: {result.summary()} ({type(model).__name__}, {args.mode or model.policy.acting_mode})")
     print(f"episode returns: {np.round(result.returns, 1).tolist()}")
     if result.successes is not None:
         print(f"episode successes: {result.successes.astype(int).tolist()}")
     return 0
 
 
-def _judge_on_dataset(model: CRR, args: argparse.Namespace) -> None:
+def _judge_on_dataset(model: Any, args: argparse.Namespace) -> None:
     """Print the dataset metrics and the FQE estimate of ``model`` on the dataset ``args.ope``."""
     from sb3_crr.datasets import load_dataset
     from sb3_crr.ope import FQE, dataset_metrics
@@ -219,14 +216,14 @@ def _judge_on_dataset(model: CRR, args: argparse.Namespace) -> None:
 def _export(args: argparse.Namespace) -> int:
     import pathlib
 
-    from sb3_crr import CRR
     from sb3_crr.export import describe_inputs, export_policy
+    from sb3_crr.offline import load_model
 
-    model = CRR.load(args.model, device="cpu")
+    model = load_model(args.model, device="cpu")  # CRR, or the baseline the file names
     out = args.out or pathlib.Path(args.model).with_suffix("")
     path = export_policy(model, out, format=args.format, mode=args.mode)
     print(
-        f"wrote {path} ({args.format}, acting mode {args.mode or model.acting_mode}; inputs: "
+        f"wrote {path} ({args.format}, {type(model).__name__}, acting mode {args.mode or model.policy.acting_mode}; inputs: "
         f"{describe_inputs(model.observation_space)})"
     )
     return 0
@@ -355,7 +352,9 @@ def _dest(flag: str) -> str:
 
 def _add_evaluate(commands: Any) -> None:
     """The ``evaluate`` command: in an env, or on a dataset without one (``--ope``)."""
-    evaluate = commands.add_parser("evaluate", help="evaluate a saved CRR model in its env, or on a dataset (--ope)")
+    evaluate = commands.add_parser(
+        "evaluate", help="evaluate a saved model (CRR, D4PG, BCQ or ABM) in its env, or on a dataset (--ope)"
+    )
     evaluate.add_argument("model", help="path of a saved model (.zip)")
     evaluate.add_argument(
         "--env",
@@ -388,7 +387,9 @@ def _add_evaluate(commands: Any) -> None:
 
 def _add_export(commands: Any) -> None:
     """The ``export`` command."""
-    export = commands.add_parser("export", help="export a saved CRR policy to ONNX / TorchScript / torch.export")
+    export = commands.add_parser(
+        "export", help="export a saved policy (CRR, D4PG or ABM) to ONNX / TorchScript / torch.export"
+    )
     export.add_argument("model", help="path of a saved model (.zip)")
     export.add_argument("--format", default="onnx", choices=["onnx", "torchscript", "torch.export"])
     export.add_argument("--out", default=None, help="output file (default: the model's path with the format's suffix)")

@@ -57,6 +57,7 @@ class ExportablePolicy(nn.Module):
                 f"acting mode {mode!r} samples the policy at random and cannot be exported; export one of "
                 f'{list(EXPORTABLE_MODES)} ("cwp" is exported as its greedy limit, "cwp_greedy").'
             )
+        policy.check_mode(mode)  # a mode of this policy's (a baseline's policy has fewer than CRR's)
         self.policy = copy.deepcopy(policy).cpu()
         self.policy.set_training_mode(False)
         for layer in self.policy.modules():  # in-place ReLUs save training memory; a traced graph run with autograd
@@ -133,6 +134,7 @@ def export_policy(model: Any, path: str | os.PathLike, format: str = "onnx", mod
     example = example_observation(policy.observation_space, batch=2)
     inputs = {INPUTS_FILE: json.dumps(input_specs(policy.observation_space))}  # ONNX files declare their inputs' shapes
     with th.no_grad():
+        module(*example)  # once eagerly: a policy that cannot act without randomness (BCQ) says so, unwrapped by a tracer
         if format == "torchscript":
             th.jit.save(th.jit.trace(module, example), str(path), _extra_files=inputs)
         elif format == "torch.export":

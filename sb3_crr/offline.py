@@ -827,13 +827,36 @@ def _is_count(value: Any) -> bool:
     return not isinstance(value, bool) and isinstance(value, numbers.Integral) and int(value) >= 1
 
 
-def _check_saved_algorithm(path: pathlib.Path, cls: type) -> None:
-    """:raise ValueError: ``path`` holds another of this package's algorithms than ``cls`` (or a subclass of it) loads."""
+def load_model(path: str | os.PathLike, device: th.device | str = "auto", **kwargs: Any) -> OfflineAlgorithm:
+    """
+    Load a model saved by any of this package's algorithms (``CRR``, ``D4PG``, ``BCQ``, ``ABM``) as the class its
+    file names; a file saved before the class was recorded loads as ``CRR``.
+
+    :param path: the saved model (``.zip``)
+    :param device: where to load it
+    :param kwargs: as the class's ``load`` takes them
+    """
+    import sb3_crr  # noqa: F401  (every algorithm of the package defined, so that its name resolves)
+
+    path = check_model_file(path)
+    ours: dict[str, type[OfflineAlgorithm]] = {algorithm.__name__: algorithm for algorithm in _subclasses(OfflineAlgorithm)}
+    algorithm = ours.get(_saved_algorithm_name(path) or "CRR", ours["CRR"])
+    return algorithm.load(path, device=device, **kwargs)
+
+
+def _saved_algorithm_name(path: pathlib.Path) -> str | None:
+    """:return: the algorithm a saved model names, or None (an older file, or not one SB3's load can read)"""
     with zipfile.ZipFile(path) as archive:
         try:
             saved = json.loads(archive.read("data")).get("algorithm_name")
-        except (ValueError, AttributeError):  # not JSON of a dict: SB3's own load says what is wrong
-            return
+        except (ValueError, AttributeError, KeyError):  # not JSON of a dict: SB3's own load says what is wrong
+            return None
+    return saved if isinstance(saved, str) else None
+
+
+def _check_saved_algorithm(path: pathlib.Path, cls: type) -> None:
+    """:raise ValueError: ``path`` holds another of this package's algorithms than ``cls`` (or a subclass of it) loads."""
+    saved = _saved_algorithm_name(path)
     ours = {algorithm.__name__: algorithm for algorithm in _subclasses(OfflineAlgorithm)}
     if saved in ours and not issubclass(cls, ours[saved]):
         raise ValueError(
@@ -841,10 +864,10 @@ def _check_saved_algorithm(path: pathlib.Path, cls: type) -> None:
         )
 
 
-def _subclasses(cls: type) -> list[type]:
+def _subclasses(cls: type[OfflineAlgorithm]) -> list[type[OfflineAlgorithm]]:
     """:return: every subclass of ``cls``, at any depth"""
-    found: list[type] = []
-    direct: list[type] = cls.__subclasses__()
+    found: list[type[OfflineAlgorithm]] = []
+    direct: list[type[OfflineAlgorithm]] = cls.__subclasses__()
     for sub in direct:
         found += [sub, *_subclasses(sub)]
     return found

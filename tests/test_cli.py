@@ -10,7 +10,7 @@ import torch as th
 from conftest import make_dataset
 from test_discrete import cartpole_dataset
 
-from sb3_crr import CRR, D4PG, OfflineDataset
+from sb3_crr import BCQ, CRR, D4PG, OfflineDataset
 from sb3_crr.cli import build_parser, main
 from sb3_crr.headless import choose_headless_gl
 
@@ -62,8 +62,8 @@ def run(argv, capsys):
         (["evaluate", "{root}/d4pg.zip", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
         (["evaluate", "{root}/d4pg.zip", "--n-envs", "0"], "argument --n-envs: must be >= 1, got 0"),
         (["evaluate", "{root}/d4pg.zip", "--threads", "-1"], "argument --threads: must be >= 0, got -1"),
-        (["evaluate", "{root}/d4pg.zip", "--env", "Pendulum-v1"], "holds a D4PG model, which CRR.load cannot read"),
-        (["export", "{root}/d4pg.zip"], "load it with sb3_crr.D4PG.load"),
+        (["evaluate", "{root}/d4pg.zip", "--mode", "cwp"], "acting mode must be one of ['deterministic'] for D4PGPolicy"),
+        (["export", "{root}/d4pg.zip", "--mode", "cwp"], "acting mode must be one of ['deterministic'] for D4PGPolicy"),
     ],
 )
 def test_every_user_mistake_is_one_line_and_status_2(files, capsys, argv, words):
@@ -99,6 +99,34 @@ def test_train_takes_the_env_from_the_datasets_metadata(files, capsys, tmp_path)
     assert CRR.load(tmp_path / "m.zip").policy_kwargs["critic_layer_norm"] is True  # CRR's default for Box actions
     argv = ["train", "--dataset", files / "pendulum.npz", *FAST, "--plain-critic", "--save", tmp_path / "plain"]
     assert run(argv, capsys)[0] == 0 and CRR.load(tmp_path / "plain.zip").policy_kwargs["critic_layer_norm"] is False
+
+
+def test_evaluate_reads_a_baselines_file_as_its_own_class(files, capsys):
+    from sb3_crr.evaluation import evaluate
+
+    status, out, _ = run(["evaluate", files / "d4pg.zip", "--episodes", "2"], capsys)  # the env the dataset named
+    assert status == 0 and out.startswith("Pendulum-v1: return") and "(D4PG, deterministic)" in out
+    expected = evaluate(D4PG.load(files / "d4pg.zip"), "Pendulum-v1", n_episodes=2, seed=0).returns
+    assert f"episode returns: {np.round(expected, 1).tolist()}" in out
+    status, out, _ = run(["evaluate", files / "d4pg.zip", "--ope", files / "pendulum.npz", "--fqe-steps", "5"], capsys)
+    assert status == 0 and "FQE (5 gradient steps" in out  # judged on the dataset without an env
+
+
+def test_export_refuses_bcq_in_one_line(files, capsys, tmp_path):
+    pendulum = OfflineDataset.load(files / "pendulum.npz")
+    BCQ("MlpPolicy", None, dataset=pendulum, batch_size=8, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "bcq.zip")
+    status, _, err = run(["export", tmp_path / "bcq.zip"], capsys)  # ONNX: its exporter would wrap the error
+    assert status == 2 and len(err.strip().splitlines()) == 1 and "no action without randomness to export" in err
+
+
+def test_export_writes_a_baselines_policy(files, capsys, tmp_path):
+    from sb3_crr.export import load_exported
+
+    status, out, _ = run(["export", files / "d4pg.zip", "--format", "torchscript", "--out", tmp_path / "d4pg"], capsys)
+    assert status == 0 and "(torchscript, D4PG, acting mode deterministic; inputs: observation (B, 3) float32)" in out
+    obs = OfflineDataset.load(files / "pendulum.npz").observations[:4]
+    expected, _ = D4PG.load(files / "d4pg.zip").predict(obs, deterministic=True)
+    np.testing.assert_allclose(load_exported(tmp_path / "d4pg.pt")(obs), expected, atol=1e-5)
 
 
 def test_train_with_a_recurrent_policy_saves_a_recurrent_model_that_evaluates(files, capsys, tmp_path):
