@@ -7,6 +7,7 @@ from sb3_crr.crr import CRR
 from sb3_crr.d4pg import D4PG
 from sb3_crr.datasets import OfflineDataset
 from sb3_crr.envs import make_env
+from sb3_crr.offline import load_model
 from sb3_crr.policies import (
     CnnLstmPolicy,
     CnnPolicy,
@@ -35,5 +36,6 @@ __all__ = [
     "OfflineReplayBuffer",
     "RecurrentCRRPolicy",
     "__version__",
+    "load_model",
     "make_env",
 ]

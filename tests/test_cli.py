@@ -10,7 +10,7 @@ import torch as th
 from conftest import make_dataset
 from test_discrete import cartpole_dataset
 
-from sb3_crr import BCQ, CRR, D4PG, OfflineDataset
+from sb3_crr import BCQ, CRR, D4PG, OfflineDataset, load_model
 from sb3_crr.cli import build_parser, main
 from sb3_crr.headless import choose_headless_gl
 
@@ -106,6 +106,7 @@ def test_evaluate_reads_a_baselines_file_as_its_own_class(files, capsys):
 
     status, out, _ = run(["evaluate", files / "d4pg.zip", "--episodes", "2"], capsys)  # the env the dataset named
     assert status == 0 and out.startswith("Pendulum-v1: return") and "(D4PG, deterministic)" in out
+    assert type(load_model(files / "d4pg.zip")) is D4PG
     expected = evaluate(D4PG.load(files / "d4pg.zip"), "Pendulum-v1", n_episodes=2, seed=0).returns
     assert f"episode returns: {np.round(expected, 1).tolist()}" in out
     status, out, _ = run(["evaluate", files / "d4pg.zip", "--ope", files / "pendulum.npz", "--fqe-steps", "5"], capsys)
