@@ -10,7 +10,7 @@ import torch as th
 from conftest import make_dataset
 from test_discrete import cartpole_dataset
 
-from sb3_crr import BCQ, CRR, D4PG, OfflineDataset, load_model
+from sb3_crr import ABM, BCQ, CRR, D4PG, OfflineDataset, load_model
 from sb3_crr.cli import build_parser, main
 from sb3_crr.headless import choose_headless_gl
 
@@ -118,6 +118,15 @@ def test_export_refuses_bcq_in_one_line(files, capsys, tmp_path):
     BCQ("MlpPolicy", None, dataset=pendulum, batch_size=8, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "bcq.zip")
     status, _, err = run(["export", tmp_path / "bcq.zip"], capsys)  # ONNX: its exporter would wrap the error
     assert status == 2 and len(err.strip().splitlines()) == 1 and "no action without randomness to export" in err
+
+
+def test_a_recurrent_abm_file_evaluates_and_its_export_is_refused_in_one_line(files, capsys, tmp_path):
+    pendulum = OfflineDataset.load(files / "pendulum.npz")
+    ABM("MlpLstmPolicy", None, dataset=pendulum, batch_size=8, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "rabm")
+    status, out, _ = run(["evaluate", tmp_path / "rabm.zip", "--episodes", "1"], capsys)
+    assert status == 0 and out.startswith("Pendulum-v1: return") and "(ABM, deterministic)" in out
+    status, _, err = run(["export", tmp_path / "rabm.zip"], capsys)
+    assert status == 2 and len(err.strip().splitlines()) == 1 and "a recurrent policy cannot be exported" in err
 
 
 def test_export_writes_a_baselines_policy(files, capsys, tmp_path):
