@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import numbers
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -20,6 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 from sb3_crr.acting import check_acting_mode
 from sb3_crr.datasets.dataset import SUCCESS_KEYS
 from sb3_crr.envs import env_for_dataset, make_env
+from sb3_crr.offline import is_count
 
 
 @dataclasses.dataclass
@@ -162,7 +162,7 @@ def evaluate(
         whatever ran before. An env made here (from an id, or the dataset's) is seeded with it too. None: torch's
         stream as it stands, as SB3's ``predict`` draws, and an env made here unseeded
     """
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, numbers.Integral) or n_episodes < 1:
+    if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be a whole number of episodes >= 1, got {n_episodes!r}")
     if env is None:
         env = _dataset_eval_env(model, seed)

@@ -186,7 +186,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         supported_action_spaces: tuple[type[spaces.Space], ...] = (spaces.Box,),
         _init_setup_model: bool = True,
     ) -> None:
-        if not _is_count(batch_size):
+        if not is_count(batch_size):
             raise ValueError(f"batch_size must be a whole number of samples >= 1, got {batch_size!r}")
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
@@ -767,11 +767,16 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         return model
 
 
+def is_count(value: Any) -> bool:
+    """:return: whether ``value`` is a whole number (not a bool) >= 1"""
+    return not isinstance(value, bool) and isinstance(value, numbers.Integral) and int(value) >= 1
+
+
 def check_log_interval(log_interval: int | None) -> None:
     """:raise ValueError: for a ``log_interval`` that is neither None nor a whole number of steps >= 1."""
     if log_interval is None:
         return
-    if isinstance(log_interval, bool) or not isinstance(log_interval, numbers.Integral) or log_interval < 1:
+    if not is_count(log_interval):
         raise ValueError(
             f"log_interval must be a number of gradient steps >= 1, or None to never dump the logger; got {log_interval!r}"
         )
@@ -822,11 +827,6 @@ def check_model_file(path: str | os.PathLike) -> pathlib.Path:
     return found
 
 
-def _is_count(value: Any) -> bool:
-    """:return: whether ``value`` is a whole number (not a bool) >= 1"""
-    return not isinstance(value, bool) and isinstance(value, numbers.Integral) and int(value) >= 1
-
-
 def load_model(path: str | os.PathLike, device: th.device | str = "auto", **kwargs: Any) -> OfflineAlgorithm:
     """
     Load a model saved by any of this package's algorithms (``CRR``, ``D4PG``, ``BCQ``, ``ABM``) as the class its
@@ -836,31 +836,29 @@ def load_model(path: str | os.PathLike, device: th.device | str = "auto", **kwar
     :param device: where to load it
     :param kwargs: as the class's ``load`` takes them
     """
-    import sb3_crr  # noqa: F401  (every algorithm of the package defined, so that its name resolves)
+    import sb3_crr  # every algorithm of the package defined, so that the name the file holds resolves
 
     path = check_model_file(path)
-    ours: dict[str, type[OfflineAlgorithm]] = {algorithm.__name__: algorithm for algorithm in _subclasses(OfflineAlgorithm)}
-    algorithm = ours.get(_saved_algorithm_name(path) or "CRR", ours["CRR"])
-    return algorithm.load(path, device=device, **kwargs)
+    return (_saved_algorithm(path) or sb3_crr.CRR).load(path, device=device, **kwargs)
 
 
-def _saved_algorithm_name(path: pathlib.Path) -> str | None:
-    """:return: the algorithm a saved model names, or None (an older file, or not one SB3's load can read)"""
+def _saved_algorithm(path: pathlib.Path) -> type[OfflineAlgorithm] | None:
+    """:return: this package's algorithm that a saved model names, or None (an older file, or not one SB3 can read)"""
     with zipfile.ZipFile(path) as archive:
         try:
             saved = json.loads(archive.read("data")).get("algorithm_name")
         except (ValueError, AttributeError, KeyError):  # not JSON of a dict: SB3's own load says what is wrong
             return None
-    return saved if isinstance(saved, str) else None
+    return next((algorithm for algorithm in _subclasses(OfflineAlgorithm) if algorithm.__name__ == saved), None)
 
 
 def _check_saved_algorithm(path: pathlib.Path, cls: type) -> None:
     """:raise ValueError: ``path`` holds another of this package's algorithms than ``cls`` (or a subclass of it) loads."""
-    saved = _saved_algorithm_name(path)
-    ours = {algorithm.__name__: algorithm for algorithm in _subclasses(OfflineAlgorithm)}
-    if saved in ours and not issubclass(cls, ours[saved]):
+    saved = _saved_algorithm(path)
+    if saved is not None and not issubclass(cls, saved):
         raise ValueError(
-            f"{path} holds a {saved} model, which {cls.__name__}.load cannot read; load it with sb3_crr.{saved}.load."
+            f"{path} holds a {saved.__name__} model, which {cls.__name__}.load cannot read; "
+            f"load it with sb3_crr.{saved.__name__}.load."
         )
 
 
