@@ -807,11 +807,7 @@ def check_model_file(path: str | os.PathLike) -> pathlib.Path:
     :raises FileNotFoundError: no such file
     :raises ValueError: the file is truncated, corrupt, or not a saved model
     """
-    found = pathlib.Path(path)
-    if not found.exists() and pathlib.Path(f"{found}.zip").exists():
-        found = pathlib.Path(f"{found}.zip")
-    if not found.is_file():
-        raise FileNotFoundError(f"{path}: no such model file; pass the .zip written by model.save() or a checkpoint.")
+    found = _model_path(path)
     try:
         with zipfile.ZipFile(found) as archive:
             broken = archive.testzip()
@@ -827,6 +823,16 @@ def check_model_file(path: str | os.PathLike) -> pathlib.Path:
     return found
 
 
+def _model_path(path: str | os.PathLike) -> pathlib.Path:
+    """:return: ``path``, or ``path.zip`` where only that exists (as SB3 looks it up); :raises FileNotFoundError: neither"""
+    found = pathlib.Path(path)
+    if not found.exists() and pathlib.Path(f"{found}.zip").exists():
+        found = pathlib.Path(f"{found}.zip")
+    if not found.is_file():
+        raise FileNotFoundError(f"{path}: no such model file; pass the .zip written by model.save() or a checkpoint.")
+    return found
+
+
 def load_model(path: str | os.PathLike, device: th.device | str = "auto", **kwargs: Any) -> OfflineAlgorithm:
     """
     Load a model saved by any of this package's algorithms (``CRR``, ``D4PG``, ``BCQ``, ``ABM``) as the class its
@@ -838,17 +844,17 @@ def load_model(path: str | os.PathLike, device: th.device | str = "auto", **kwar
     """
     import sb3_crr  # every algorithm of the package defined, so that the name the file holds resolves
 
-    path = check_model_file(path)
+    path = _model_path(path)  # the class's load checks the file whole
     return (_saved_algorithm(path) or sb3_crr.CRR).load(path, device=device, **kwargs)
 
 
 def _saved_algorithm(path: pathlib.Path) -> type[OfflineAlgorithm] | None:
     """:return: this package's algorithm that a saved model names, or None (an older file, or not one SB3 can read)"""
-    with zipfile.ZipFile(path) as archive:
-        try:
+    try:
+        with zipfile.ZipFile(path) as archive:
             saved = json.loads(archive.read("data")).get("algorithm_name")
-        except (ValueError, AttributeError, KeyError):  # not JSON of a dict: SB3's own load says what is wrong
-            return None
+    except (zipfile.BadZipFile, EOFError, OSError, zlib.error, ValueError, AttributeError, KeyError):
+        return None  # not a readable zip of a JSON dict: check_model_file or SB3's own load says what is wrong
     return next((algorithm for algorithm in _subclasses(OfflineAlgorithm) if algorithm.__name__ == saved), None)
 
 

@@ -8,7 +8,7 @@ from conftest import TINY, make_dataset
 from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.utils import LinearSchedule
 
-from sb3_crr import CRR
+from sb3_crr import CRR, load_model
 from sb3_crr.offline import check_model_file
 
 # Every moving part: targets updated mid-run, an exp filter, an ensemble, clipping, K-step returns.
@@ -115,8 +115,9 @@ def test_a_truncated_model_file_is_a_clear_error(data, tmp_path, fraction):
     build(data).save(tmp_path / "model.zip")
     content = (tmp_path / "model.zip").read_bytes()
     (tmp_path / "cut.zip").write_bytes(content[: int(len(content) * fraction)])
-    with pytest.raises(ValueError, match="truncated or corrupt"):
-        CRR.load(tmp_path / "cut.zip")
+    for load in (CRR.load, load_model):
+        with pytest.raises(ValueError, match="truncated or corrupt"):
+            load(tmp_path / "cut.zip")
 
 
 def test_a_corrupt_member_is_found_by_its_checksum(data, tmp_path):
@@ -127,8 +128,11 @@ def test_a_corrupt_member_is_found_by_its_checksum(data, tmp_path):
     (tmp_path / "bad.zip").write_bytes(bytes(content))
     with pytest.raises(ValueError, match="damaged|truncated or corrupt"):
         check_model_file(tmp_path / "bad.zip")
-    with pytest.raises(FileNotFoundError, match="no such model file"):
-        CRR.load(tmp_path / "missing.zip")
+    for load in (CRR.load, load_model):
+        with pytest.raises(FileNotFoundError, match="no such model file"):
+            load(tmp_path / "missing.zip")
+        with pytest.raises(ValueError, match="damaged|truncated or corrupt"):
+            load(tmp_path / "bad.zip")
 
 
 def test_minibatches_and_policy_samples_come_from_one_stream_that_goes_on_across_datasets(data):
