@@ -21,6 +21,7 @@ from sb3_crr.policies import (
     MultiInputPolicy,
 )
 from sb3_crr.policies.abm import ABMPolicy, MPODuals, RecurrentABMPolicy
+from sb3_crr.settings import check_count, check_positive
 from sb3_crr.steps import (
     SEQUENCE_BATCH_SIZE,
     TRANSITION_BATCH_SIZE,
@@ -165,12 +166,6 @@ class ABM(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if n_action_samples < 1:
-            raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
-        if min(epsilon, epsilon_mean, epsilon_std) <= 0:
-            raise ValueError(
-                f"the KL bounds must be > 0, got epsilon={epsilon}, epsilon_mean={epsilon_mean}, epsilon_std={epsilon_std}"
-            )
         recurrent = is_recurrent(policy, self.policy_aliases)
         sequence = sequence_settings(recurrent, sequence_length, burn_in, sequence_period)
         if batch_size is None:
@@ -204,6 +199,14 @@ class ABM(OfflineAlgorithm):
         self.sequence_length, self.burn_in, self.sequence_period = sequence
         if _init_setup_model:
             self._setup_model()
+
+    def _check_settings(self) -> None:
+        super()._check_settings()
+        check_count("n_action_samples", self.n_action_samples)
+        for name in ("epsilon", "epsilon_mean", "epsilon_std"):
+            check_positive(name, getattr(self, name), hint=" (a KL bound)")
+        if self.sequence_length is not None:
+            sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period)
 
     @property
     def actor(self) -> MixtureActor:

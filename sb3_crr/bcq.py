@@ -12,6 +12,7 @@ from sb3_crr import losses
 from sb3_crr.offline import OfflineAlgorithm
 from sb3_crr.policies import DistributionalCritic
 from sb3_crr.policies.bcq import ActionVAE, BCQCnnPolicy, BCQMultiInputPolicy, BCQPolicy, PerturbationActor
+from sb3_crr.settings import check_count, check_real
 
 
 class BCQ(OfflineAlgorithm):
@@ -90,10 +91,6 @@ class BCQ(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if not 0.0 <= lmbda <= 1.0:
-            raise ValueError(f"lmbda must be in [0, 1], got {lmbda}")
-        if n_action_samples < 1 or kl_weight < 0:
-            raise ValueError(f"n_action_samples must be >= 1 and kl_weight >= 0, got {n_action_samples} and {kl_weight}")
         super().__init__(
             policy,
             env,
@@ -121,6 +118,12 @@ class BCQ(OfflineAlgorithm):
         self.kl_weight = kl_weight
         if _init_setup_model:
             self._setup_model()
+
+    def _check_settings(self) -> None:
+        super()._check_settings()
+        check_real("lmbda", self.lmbda, 0.0, 1.0)
+        check_count("n_action_samples", self.n_action_samples)
+        check_real("kl_weight", self.kl_weight, 0.0, high_open=True)
 
     @property
     def vae(self) -> ActionVAE:

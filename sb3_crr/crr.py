@@ -42,6 +42,7 @@ from sb3_crr.policies.discrete import (
     DiscreteCRRPolicy,
     DiscreteMultiInputPolicy,
 )
+from sb3_crr.settings import check_choice, check_count, check_positive, policy_setting
 from sb3_crr.steps import (
     SEQUENCE_BATCH_SIZE,
     TRANSITION_BATCH_SIZE,
@@ -236,21 +237,10 @@ class CRR(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if filter not in losses.FILTERS:
-            raise ValueError(f"filter must be one of {losses.FILTERS}, got {filter!r}")
-        if advantage not in losses.ADVANTAGES:
-            raise ValueError(f"advantage must be one of {losses.ADVANTAGES}, got {advantage!r}")
-        if k_step < 1 or n_action_samples < 1 or n_target_samples < 1:
-            raise ValueError(
-                f"k_step, n_action_samples and n_target_samples must be >= 1, got {k_step}, {n_action_samples} and "
-                f"{n_target_samples}"
-            )
-        if n_step is not None and n_step < 1:
-            raise ValueError(f"n_step must be >= 1 (or None for the default), got {n_step}")
-        if beta <= 0 or cwp_beta <= 0:
-            raise ValueError(f"beta and cwp_beta must be > 0, got {beta} and {cwp_beta}")
-        if max_weight <= 0:
-            raise ValueError(f"max_weight must be > 0 (the exp filter's clip of exp(A/beta)), got {max_weight}")
+        check_choice("filter", filter, losses.FILTERS)  # before the defaults below read it
+        check_choice("advantage", advantage, losses.ADVANTAGES)
+        if n_step is not None:  # before the recurrent check below reads it
+            check_count("n_step", n_step, hint=" (or None for the default)")
         clashes = sorted(set(policy_kwargs or {}) & set(_ALGORITHM_ACTING_KEYWORDS))
         if clashes:
             raise ValueError(
@@ -301,7 +291,6 @@ class CRR(OfflineAlgorithm):
         self.advantage = advantage
         self.beta = beta
         self.max_weight = max_weight
-        self.n_action_samples = n_action_samples
         self.n_target_samples = n_target_samples
         self.k_step = k_step
         if _init_setup_model:
@@ -372,16 +361,26 @@ class CRR(OfflineAlgorithm):
         """
         return self.filter != "bc" or needs_critic(self.acting_mode) or self.recurrent
 
-    @property
-    def acting_mode(self) -> str:
-        """How ``predict(deterministic=True)`` acts (kept by the policy, which is saved with it)."""
-        return self.policy_kwargs["acting_mode"]
+    acting_mode = policy_setting("acting_mode", "How ``predict(deterministic=True)`` acts", check_acting_mode)
 
-    @acting_mode.setter
-    def acting_mode(self, mode: str) -> None:
-        self.policy_kwargs["acting_mode"] = check_acting_mode(mode)
-        if hasattr(self, "policy"):
-            self.policy.acting_mode = mode
+    cwp_beta = policy_setting("cwp_beta", "CWP's temperature", lambda value: check_positive("cwp_beta", value))
+    n_action_samples = policy_setting(
+        "n_action_samples",
+        "m, the policy samples per state of the advantage and of CWP",
+        lambda value: check_count("n_action_samples", value),
+    )
+
+    def _check_settings(self) -> None:
+        super()._check_settings()
+        check_choice("filter", self.filter, losses.FILTERS)
+        check_choice("advantage", self.advantage, losses.ADVANTAGES)
+        check_positive("beta", self.beta)
+        check_positive("max_weight", self.max_weight, finite=False, hint=" (the exp filter's clip of exp(A/beta))")
+        check_positive("cwp_beta", self.cwp_beta)
+        for name in ("n_action_samples", "n_target_samples", "k_step", "n_step"):
+            check_count(name, getattr(self, name))
+        if self.sequence_length is not None:
+            sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period)
 
     @property
     def actor(self) -> MixtureActor | CategoricalActor:

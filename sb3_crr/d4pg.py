@@ -12,6 +12,7 @@ from sb3_crr import losses
 from sb3_crr.offline import OfflineAlgorithm
 from sb3_crr.policies import DistributionalCritic
 from sb3_crr.policies.d4pg import D4PGCnnPolicy, D4PGMultiInputPolicy, D4PGPolicy, DeterministicActor
+from sb3_crr.settings import check_count, check_positive
 
 
 class D4PG(OfflineAlgorithm):
@@ -88,10 +89,6 @@ class D4PG(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if n_step < 1:
-            raise ValueError(f"n_step must be >= 1, got {n_step}")
-        if dqda_clipping is not None and dqda_clipping <= 0:
-            raise ValueError(f"dqda_clipping must be > 0 or None, got {dqda_clipping}")
         super().__init__(
             policy,
             env,
@@ -118,6 +115,12 @@ class D4PG(OfflineAlgorithm):
         self.dqda_clipping = dqda_clipping
         if _init_setup_model:
             self._setup_model()
+
+    def _check_settings(self) -> None:
+        super()._check_settings()
+        check_count("n_step", self.n_step)
+        if self.dqda_clipping is not None:
+            check_positive("dqda_clipping", self.dqda_clipping, hint=" (or None for no clipping)")
 
     @property
     def actor(self) -> DeterministicActor:

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 from sb3_crr.acting import check_acting_mode
 from sb3_crr.datasets.dataset import SUCCESS_KEYS
 from sb3_crr.envs import env_for_dataset, make_env
-from sb3_crr.offline import is_count
+from sb3_crr.settings import is_count
 
 
 @dataclasses.dataclass

@@ -19,6 +19,7 @@ import copy
 import json
 import os
 import pathlib
+import zipfile
 from typing import Any
 
 import numpy as np
@@ -190,7 +191,12 @@ def load_exported(path: str | os.PathLike) -> Any:
     :param path: a file written by :func:`export_policy`
     """
     path = pathlib.Path(path)
-    if path.suffix == ".onnx":
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no such exported policy; pass a file written by export_policy (or the export command)"
+        )
+    format = exported_format(path)
+    if format == "onnx":
         import onnxruntime
 
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -208,7 +214,7 @@ def load_exported(path: str | os.PathLike) -> Any:
 
         return _checked(run_batch, declared, path)
     extra: dict[str, Any] = {INPUTS_FILE: ""}
-    if path.suffix == ".pt2":
+    if format == "torch.export":
         module = th.export.load(str(path), extra_files=extra).module()
     else:
         module = th.jit.load(str(path), _extra_files=extra)
@@ -222,6 +228,18 @@ def load_exported(path: str | os.PathLike) -> Any:
         return module(*(as_input(o) for o in obs)).detach().numpy()
 
     return _checked(run_module, specs, path)
+
+
+def exported_format(path: str | os.PathLike) -> str:
+    """
+    :return: the format of an exported policy, read from the file, whatever its name: ``"onnx"`` (a protobuf, not a
+        zip), ``"torch.export"`` (a zip with an ``archive_format`` record) or ``"torchscript"`` (another zip)
+    """
+    if not zipfile.is_zipfile(path):
+        return "onnx"
+    with zipfile.ZipFile(path) as archive:
+        names = archive.namelist()
+    return "torch.export" if any(name.rsplit("/", 1)[-1] == "archive_format" for name in names) else "torchscript"
 
 
 def _checked(run_batch: Any, specs: list[tuple[str, tuple[int, ...], str]] | None, path: pathlib.Path) -> Any:

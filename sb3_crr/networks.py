@@ -6,6 +6,8 @@ from __future__ import annotations
 import torch as th
 from torch import nn
 
+from sb3_crr.settings import check_count
+
 PAPER = "paper"
 
 
@@ -158,8 +160,8 @@ class LstmCore(nn.Module):
         lstm_kwargs: dict | None = None,
     ) -> None:
         super().__init__()
-        if hidden_size < 1 or n_layers < 1:
-            raise ValueError(f"lstm_hidden_size and n_lstm_layers must be >= 1, got {hidden_size} and {n_layers}")
+        check_count("lstm_hidden_size", hidden_size)
+        check_count("n_lstm_layers", n_layers)
         self.pre = pre if pre is not None else nn.Identity()
         lstm_input = pre.output_dim if pre is not None else input_dim
         self.lstm = nn.LSTM(lstm_input, hidden_size, num_layers=n_layers, **(lstm_kwargs or {}))

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-import numbers
 import os
 import pathlib
 import time
@@ -55,6 +54,7 @@ from sb3_crr.policies import MultiInputLstmPolicy, MultiInputPolicy
 from sb3_crr.policies.base import PAPER_SUPPORT
 from sb3_crr.precision import autocast, autocast_dtype, check_precision, fp32_matmul_math, full_precision, matmul_math
 from sb3_crr.resume import capture_rng_states, restore_global_rng_states, restore_sampler_state, sampler_seed
+from sb3_crr.settings import check_count, check_positive, check_real, is_count
 
 # Gradient steps between two divergence checks when learn() is not given a log interval.
 CHECK_INTERVAL = 1000
@@ -186,16 +186,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         supported_action_spaces: tuple[type[spaces.Space], ...] = (spaces.Box,),
         _init_setup_model: bool = True,
     ) -> None:
-        if not is_count(batch_size):
-            raise ValueError(f"batch_size must be a whole number of samples >= 1, got {batch_size!r}")
-        if target_update_interval < 1:
-            raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
-        if not 0.0 < tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {tau}")
-        if reward_scale <= 0:
-            raise ValueError(f"reward_scale must be > 0, got {reward_scale}")
-        if on_nonfinite not in NONFINITE_ACTIONS:
-            raise ValueError(f"on_nonfinite must be one of {NONFINITE_ACTIONS}, got {on_nonfinite!r}")
         self.precision = check_precision(precision)
         self.dataset_source = os.fspath(dataset) if isinstance(dataset, str | os.PathLike) else None
         named_env = env if isinstance(env, str) else None
@@ -251,7 +241,25 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self._last_finite: tuple[int, dict[str, float]] | None = None
 
     # ------------------------------------------------------------------ setup
+    def _check_settings(self) -> None:
+        """
+        Refuse a setting out of its range, naming it (``sb3_crr.settings``): run when the model is built, when it
+        is loaded (``load``'s keywords set attributes) and when ``learn`` starts. A subclass adds its own settings.
+        """
+        check_count("batch_size", self.batch_size)
+        check_count("target_update_interval", self.target_update_interval, hint=" (gradient steps between target updates)")
+        check_real("tau", self.tau, 0.0, 1.0, low_open=True)
+        check_real("gamma", self.gamma, 0.0, 1.0)
+        if not callable(self.learning_rate):
+            check_positive("learning_rate", self.learning_rate, hint=" (or a schedule: a function of the progress)")
+        if self.max_grad_norm is not None:
+            check_positive("max_grad_norm", self.max_grad_norm, hint=" (or None for no clipping)")
+        check_positive("reward_scale", self.reward_scale)
+        if self.on_nonfinite not in NONFINITE_ACTIONS:
+            raise ValueError(f"on_nonfinite must be one of {NONFINITE_ACTIONS}, got {self.on_nonfinite!r}")
+
     def _setup_model(self) -> None:
+        self._check_settings()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         dataset = None if self.dataset is None else self._prepare_dataset(self.dataset)
@@ -426,7 +434,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :param reset_num_timesteps: start counting from 0 (else continue: a loaded model resumes where it was saved)
         :param progress_bar: show a tqdm/rich progress bar
         """
+        check_count("total_timesteps", total_timesteps, minimum=0, hint=" (the gradient steps to run)")
         check_log_interval(log_interval)
+        self._check_settings()
         if self.replay_buffer is None:
             raise ValueError(
                 f"{type(self).__name__} has no dataset to learn from. Pass one: {type(self).__name__}(..., dataset=...), "
@@ -474,8 +484,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             total_timesteps += self.num_timesteps
         self._total_timesteps = total_timesteps
         self._num_timesteps_at_start = self.num_timesteps
-        # The schedule's position follows the step count, whatever the last learn() left (a resumed run included).
-        self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+        # The schedule's position follows the step count, whatever the last learn() left (a resumed run included);
+        # learn(0) on a new model runs no step and leaves it at the start.
+        if total_timesteps > 0:
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
         self._guard.reset(self.num_timesteps)
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
@@ -767,11 +779,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         return model
 
 
-def is_count(value: Any) -> bool:
-    """:return: whether ``value`` is a whole number (not a bool) >= 1"""
-    return not isinstance(value, bool) and isinstance(value, numbers.Integral) and int(value) >= 1
-
-
 def check_log_interval(log_interval: int | None) -> None:
     """:raise ValueError: for a ``log_interval`` that is neither None nor a whole number of steps >= 1."""
     if log_interval is None:
@@ -958,7 +965,10 @@ def _channels_first(dataset: OfflineDataset, observation_space: spaces.Space) ->
 
     observations = dataset.observations
     if isinstance(observations, dict) and isinstance(observation_space, spaces.Dict):
-        changed: Any = {key: transpose(value, observation_space[key]) for key, value in observations.items()}
+        spaces_of = observation_space.spaces  # a key the space lacks: check_spaces names it next
+        changed: Any = {
+            key: transpose(value, spaces_of[key]) if key in spaces_of else value for key, value in observations.items()
+        }
         if all(changed[key] is observations[key] for key in changed):
             return dataset
     elif isinstance(observations, np.ndarray):

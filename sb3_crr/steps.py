@@ -17,6 +17,7 @@ from sb3_crr.buffers import SequenceSamples
 from sb3_crr.distributions import GaussianMixture, MixtureDraws
 from sb3_crr.policies import CRRPolicy, RecurrentCRRPolicy, RecurrentMixtureActor
 from sb3_crr.policies.recurrent import map_obs
+from sb3_crr.settings import check_count
 
 #: the default minibatch (paper A.4.2): 1024 transitions, or 128 sequences for a recurrent policy
 TRANSITION_BATCH_SIZE, SEQUENCE_BATCH_SIZE = 1024, 128
@@ -194,8 +195,8 @@ def sequence_settings(
     sequence_length = 40 if sequence_length is None else sequence_length
     burn_in = 0 if burn_in is None else burn_in
     period = 1 if period is None else period
-    if sequence_length < 1 or burn_in < 0 or period < 1:
-        raise ValueError(
-            f"sequence_length and sequence_period must be >= 1 and burn_in >= 0, got {sequence_length}, {period} and {burn_in}"
-        )
-    return sequence_length, burn_in, period
+    return (
+        check_count("sequence_length", sequence_length, hint=" (steps of a training window)"),
+        check_count("burn_in", burn_in, minimum=0, hint=" (steps that only warm the LSTM up)"),
+        check_count("sequence_period", period, hint=" (steps between two windows' starts)"),
+    )

@@ -210,7 +210,7 @@ def test_bad_keywords_are_rejected(env, dataset):
     for kwargs in (dict(filter="softmax"), dict(advantage="median"), dict(tau=0.0), dict(k_step=0)):
         with pytest.raises(ValueError):
             CRR("MlpPolicy", env, dataset=dataset, **kwargs)
-    with pytest.raises(ValueError, match="max_weight must be > 0"):
+    with pytest.raises(ValueError, match=r"max_weight must be a number > 0 \(the exp filter's clip of exp\(A/beta\)\)"):
         CRR("MlpPolicy", env, dataset=dataset, filter="exp", max_weight=0.0)
     model = tiny(env, dataset)
     for bad in (0, -5, 2.5):
@@ -282,7 +282,7 @@ def test_td_target_over_several_policy_samples_is_the_mean_of_the_one_sample_tar
 
 
 def test_n_target_samples_is_checked_saved_and_changes_training(env, dataset, tmp_path):
-    with pytest.raises(ValueError, match="n_target_samples must be >= 1, got 1, 4 and 0"):
+    with pytest.raises(ValueError, match="n_target_samples must be a whole number >= 1, got 0"):
         tiny(env, dataset, n_target_samples=0)
     model = tiny(env, dataset, n_target_samples=4).learn(20)
     model.save(tmp_path / "model")

@@ -268,6 +268,10 @@ def test_observations_outside_finite_env_bounds_warn_naming_observations():
     dataset.observations[5, 2] = 7.0
     with pytest.warns(UserWarning, match="observations: 1 rows .*row 5.* outside the env's observation bounds"):
         dataset.check_spaces(spaces.Box(-5, 5, (3,), np.float32), dataset.action_space)
+    # the message gives the bounds of the element outside them, not the extremes over all dimensions
+    wide = spaces.Box(np.array([-5, -100, -5], np.float32), np.array([100, 5, 5], np.float32))
+    with pytest.warns(UserWarning, match=r"bounds \(there: dimension 2 is 7, outside \[-5, 5\]\)"):
+        dataset.check_spaces(wide, dataset.action_space)
 
 
 def test_discrete_actions_outside_the_env_are_an_error_naming_actions():

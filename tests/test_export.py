@@ -33,6 +33,17 @@ def test_exported_deterministic_policy_gives_predicts_actions(model, fmt, tmp_pa
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript", "torch.export"])
+def test_an_exported_file_loads_by_its_content_whatever_its_name(model, fmt, tmp_path):
+    obs = np.random.default_rng(1).standard_normal((4, 3)).astype(np.float32)
+    written = export_policy(model, tmp_path / "policy.v2", fmt, mode="deterministic")
+    assert written == tmp_path / "policy.v2"  # a name with a suffix is kept as given
+    renamed = written.rename(tmp_path / "policy.bin")
+    np.testing.assert_allclose(load_exported(renamed)(obs), model.predict(obs, mode="deterministic")[0], atol=1e-5)
+    with pytest.raises(FileNotFoundError, match="no such exported policy"):
+        load_exported(tmp_path / "missing.onnx")
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript", "torch.export"])
 def test_an_exported_policy_refuses_observations_of_the_wrong_shape_or_count_naming_what_it_takes(model, fmt, tmp_path):
     run = load_exported(export_policy(model, tmp_path / "policy", fmt, mode="deterministic"))
     with pytest.raises(ValueError, match=r"observation has shape \(2, 4\); policy\.\w+ takes observation \(B, 3\) float32"):

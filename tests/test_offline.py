@@ -8,6 +8,7 @@ import torch as th
 from conftest import TINY, make_dataset
 
 from sb3_crr import CRR, OfflineDataset
+from sb3_crr.datasets import DatasetError
 from sb3_crr.evaluation import evaluate
 
 
@@ -45,7 +46,7 @@ def test_no_env_and_no_dataset_is_a_clear_error():
 
 def test_a_batch_size_below_one_is_a_clear_error(dataset):
     for batch_size in (0, -4, 2.5):
-        with pytest.raises(ValueError, match=f"batch_size must be a whole number of samples >= 1, got {batch_size}"):
+        with pytest.raises(ValueError, match=f"batch_size must be a whole number >= 1, got {batch_size}"):
             CRR("MlpPolicy", None, dataset=dataset, batch_size=batch_size, policy_kwargs=TINY)
 
 
@@ -92,3 +93,17 @@ def test_channel_last_image_data_without_env_gets_sb3s_channel_first_space():
     assert model.replay_buffer.observations.shape == (22, 3, 36, 36)
     model.learn(2)
     assert th.isfinite(model.policy.actor.means.weight).all()
+
+
+def test_dict_data_with_a_key_the_env_lacks_is_an_error_naming_the_keys():
+    n, rng = 40, np.random.default_rng(0)
+    observations = {key: rng.standard_normal((n + 1, 2)).astype(np.float32) for key in "abc"}
+    actions = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    data = OfflineDataset(observations, actions, np.ones(n, np.float32), np.arange(n) == n - 1, np.zeros(n, bool))
+
+    class TwoKeys(gym.Env):
+        observation_space = gym.spaces.Dict({key: gym.spaces.Box(-np.inf, np.inf, (2,), np.float32) for key in "ab"})
+        action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    with pytest.raises(DatasetError, match=r"keys \['a', 'b'\], the dataset has \['a', 'b', 'c'\]"):
+        CRR("MultiInputPolicy", TwoKeys(), dataset=data, batch_size=8, policy_kwargs=TINY)

@@ -159,7 +159,17 @@ def check_fit(name: str, array: np.ndarray, space: spaces.Space, whose: str, out
     if not count:
         return False
     kind = "action" if name == "actions" else "observation"
-    where = f"{count} rows (first at row {first}) lie outside {whose} {kind} bounds [{space.low.min()}, {space.high.max()}]"
+    low, high, row = space.low.reshape(-1), space.high.reshape(-1), np.asarray(array[first]).reshape(-1)
+    index = int(np.argmax((row < low) | (row > high)))  # the first element outside, of the first row outside
+    element = (
+        f"element {tuple(int(i) for i in np.unravel_index(index, space.shape))}"
+        if len(space.shape) > 1
+        else f"dimension {index}"
+    )
+    where = (
+        f"{count} rows (first at row {first}) lie outside {whose} {kind} bounds (there: {element} is {row[index]:g}, "
+        f"outside [{low[index]:g}, {high[index]:g}])"
+    )
     if name == "actions" and outside == "return":
         return True
     if name == "actions" and outside == "raise":

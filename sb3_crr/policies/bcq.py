@@ -18,6 +18,7 @@ from torch import nn
 from sb3_crr.networks import make_body
 from sb3_crr.policies.base import NetArch, NormalizedModel, OfflinePolicy
 from sb3_crr.policies.feedforward import DistributionalCritic
+from sb3_crr.settings import check_count, check_real
 
 BCQ_NET_ARCH: dict[str, list[int] | str] = {"vae": [750, 750], "pi": [400, 300], "qf": [400, 300]}
 
@@ -169,10 +170,9 @@ class BCQPolicy(OfflinePolicy):
     ) -> None:
         if not isinstance(action_space, spaces.Box) or not np.isfinite(np.r_[action_space.low, action_space.high]).all():
             raise ValueError(f"BCQ needs a bounded Box action space (its VAE decodes into the bounds), got {action_space}")
-        if not phi >= 0 or n_critics < 1 or n_acting_samples < 1:
-            raise ValueError(
-                f"phi must be >= 0, n_critics and n_acting_samples >= 1; got {phi}, {n_critics}, {n_acting_samples}"
-            )
+        check_real("phi", phi, 0.0, high_open=True)
+        check_count("n_critics", n_critics)
+        check_count("n_acting_samples", n_acting_samples)
         super().__init__(
             observation_space,
             action_space,

@@ -20,6 +20,7 @@ from sb3_crr.acting import ACTING_MODES, choose_discrete_actions
 from sb3_crr.distributions import Categorical
 from sb3_crr.networks import make_body
 from sb3_crr.policies.base import PAPER_SUPPORT, NetArch, NormalizedModel, OfflinePolicy, critic_support
+from sb3_crr.settings import check_count
 
 
 class CategoricalActor(NormalizedModel):
@@ -76,8 +77,7 @@ class DiscreteCritic(NormalizedModel):
         normalize_images: bool = True,
     ) -> None:
         super().__init__(observation_space, action_space, features_extractor, normalize_images)
-        if n_atoms < 1 or n_critics < 1:
-            raise ValueError(f"n_atoms and n_critics must be >= 1, got {n_atoms} and {n_critics}")
+        n_atoms, n_critics = check_count("n_atoms", n_atoms), check_count("n_critics", n_critics)
         if n_atoms > 1 and not v_max > v_min:
             raise ValueError(f"the critic's support needs v_max > v_min, got [{v_min}, {v_max}]")
         self.n_actions = int(action_space.n)

@@ -22,6 +22,7 @@ from sb3_crr.acting import ACTING_MODES, choose_actions
 from sb3_crr.distributions import GaussianMixture
 from sb3_crr.networks import PAPER, make_body
 from sb3_crr.policies.base import PAPER_SUPPORT, NetArch, NormalizedModel, OfflinePolicy, critic_support
+from sb3_crr.settings import check_count
 
 
 class MixtureActor(NormalizedModel):
@@ -54,7 +55,7 @@ class MixtureActor(NormalizedModel):
         if not 0 < min_std < init_std:
             raise ValueError(f"the mixture needs 0 < min_std < init_std, got min_std={min_std}, init_std={init_std}")
         self.action_dim = int(np.prod(action_space.shape))
-        self.n_components = n_components
+        self.n_components = check_count("n_components", n_components, hint=" (the mixture's Gaussians; 1: a plain Gaussian)")
         self.min_std = min_std
         self.tanh_means = tanh_means
         if tanh_means:
@@ -130,8 +131,7 @@ class DistributionalCritic(NormalizedModel):
         normalize_images: bool = True,
     ) -> None:
         super().__init__(observation_space, action_space, features_extractor, normalize_images)
-        if n_atoms < 1 or n_critics < 1:
-            raise ValueError(f"n_atoms and n_critics must be >= 1, got {n_atoms} and {n_critics}")
+        n_atoms, n_critics = check_count("n_atoms", n_atoms), check_count("n_critics", n_critics)
         if n_atoms > 1 and not v_max > v_min:
             raise ValueError(f"the critic's support needs v_max > v_min, got [{v_min}, {v_max}]")
         self.action_dim = int(np.prod(action_space.shape))
