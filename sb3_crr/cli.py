@@ -49,13 +49,17 @@ def _build_model(args: argparse.Namespace) -> Any:
     from sb3_crr.datasets import load_dataset
 
     if args.resume:
-        given = [flag for flag, default in args.model_options.items() if getattr(args, _dest(flag)) != default]
-        if given:
-            raise ValueError(
-                f"--resume {args.resume} goes on with the checkpoint's own settings, and {', '.join(given)} would "
-                f"change them: drop {'it' if len(given) == 1 else 'them'}, or train a new model without --resume."
-            )
         model = CRR.load(args.resume, device=args.device)
+        saved = _checkpoint_options(model)
+        given = [flag for flag, default in args.model_options.items() if getattr(args, _dest(flag)) != default]
+        changed = [flag for flag in given if getattr(args, _dest(flag)) != saved[flag]]  # the same value: harmless
+        if changed:
+            settings = ", ".join(f"{flag} {saved[flag]}" for flag in changed)
+            raise ValueError(
+                f"--resume {args.resume} goes on with the checkpoint's own settings ({settings}), and "
+                f"{', '.join(changed)} would change them: drop {'it' if len(changed) == 1 else 'them'}, or train a new "
+                "model without --resume."
+            )
         source = args.dataset or model.dataset_source or model.env_id
         if source is None:
             raise ValueError(f"--resume {args.resume}: the checkpoint does not name its dataset; pass --dataset PATH.")
@@ -94,12 +98,35 @@ def _build_model(args: argparse.Namespace) -> Any:
     return model
 
 
+def _checkpoint_options(model: Any) -> dict[str, Any]:
+    """:return: for each flag that builds a new model, the value that gives the checkpoint's own setting"""
+    policy_kwargs = model.policy_kwargs
+    aliases = [alias for alias, policy in type(model).policy_aliases.items() if policy is model.policy_class]
+    return {
+        "--policy": aliases[0] if aliases else None,
+        "--filter": model.filter,
+        "--advantage": model.advantage,
+        "--batch-size": model.batch_size,
+        "--learning-rate": model.learning_rate,
+        "--v-min": policy_kwargs.get("v_min"),
+        "--v-max": policy_kwargs.get("v_max"),
+        "--acting-mode": model.acting_mode,
+        "--on-nonfinite": model.on_nonfinite,
+        "--raw-observations": not model.normalize_observations,
+        "--n-step": model.n_step,
+        "--plain-critic": policy_kwargs.get("critic_layer_norm") is False,
+        "--seed": model.seed,
+        "--precision": model.precision,
+    }
+
+
 def _train(args: argparse.Namespace) -> int:
     from gymnasium import spaces
     from stable_baselines3.common.callbacks import CheckpointCallback
 
     from sb3_crr.envs import env_for_dataset
     from sb3_crr.evaluation import evaluate
+    from sb3_crr.offline import model_file_name
 
     if args.threads:
         th.set_num_threads(args.threads)
@@ -123,7 +150,7 @@ def _train(args: argparse.Namespace) -> int:
     trained = time.time() - start
     if args.save:
         model.save(args.save)
-        print(f"saved to {args.save}.zip" if not str(args.save).endswith(".zip") else f"saved to {args.save}")
+        print(f"saved to {model_file_name(args.save)}")
     returns = dataset.episode_returns
     print(f"\nCRR ({model.filter}, {model.advantage}) after {model.num_timesteps} gradient steps ({trained:.0f} s):")
     env_id = args.env or (None if args.dataset else model.env_id)  # None: the dataset's own evaluation env

@@ -250,8 +250,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         check_count("target_update_interval", self.target_update_interval, hint=" (gradient steps between target updates)")
         check_real("tau", self.tau, 0.0, 1.0, low_open=True)
         check_real("gamma", self.gamma, 0.0, 1.0)
-        if not callable(self.learning_rate):
-            check_positive("learning_rate", self.learning_rate, hint=" (or a schedule: a function of the progress)")
+        if not callable(self.learning_rate):  # (0: no learning, as SB3's loaders pass for acting only)
+            check_real("learning_rate", self.learning_rate, 0.0, high_open=True, hint=" (or a function of the progress)")
         if self.max_grad_norm is not None:
             check_positive("max_grad_norm", self.max_grad_norm, hint=" (or None for no clipping)")
         check_positive("reward_scale", self.reward_scale)
@@ -730,8 +730,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             if isinstance(path, io.IOBase):
                 super().save(path, exclude, include)
                 return
-            final = pathlib.Path(path)
-            final = final.with_name(final.name + ".zip") if final.suffix == "" else final
+            final = model_file_name(path)
             with atomic_path(final) as temporary:
                 super().save(temporary, exclude, include)
             self._last_checkpoint = str(final)
@@ -828,6 +827,12 @@ def check_model_file(path: str | os.PathLike) -> pathlib.Path:
             "or not written by model.save(). Load an earlier checkpoint or save the model again."
         )
     return found
+
+
+def model_file_name(path: str | os.PathLike) -> pathlib.Path:
+    """:return: the file ``save(path)`` writes: ``path``, with ``.zip`` appended when it has no suffix (as SB3 does)"""
+    path = pathlib.Path(path)
+    return path.with_name(path.name + ".zip") if path.suffix == "" else path
 
 
 def _model_path(path: str | os.PathLike) -> pathlib.Path:

@@ -169,10 +169,15 @@ def test_train_resume_from_a_checkpoint_equals_the_uninterrupted_run(files, caps
     assert status == 2 and "already at step 40" in err
     # a flag that builds a new model would be lost on --resume: it is refused, naming it
     status, _, err = run(["train", "--resume", tmp_path / "resumed.zip", "--steps", "60", "--filter", "exp"], capsys)
-    assert status == 2 and "--filter would change them" in err
+    assert status == 2 and "own settings (--filter binary), and --filter would change them" in err
     argv = ["train", "--resume", tmp_path / "resumed.zip", "--steps", "60", "--n-step", "1", "--plain-critic"]
     status, _, err = run(argv, capsys)
     assert status == 2 and "--n-step, --plain-critic would change them: drop them" in err
+    # the checkpoint's own settings given again change nothing: they are taken; the saved name is the file written
+    argv = ["train", "--resume", tmp_path / "resumed.zip", "--steps", "45", "--batch-size", "16", "--filter", "binary"]
+    status, out, err = run([*argv, "--eval-episodes", "0", "--save", tmp_path / "model.v1"], capsys)
+    assert status == 0, err
+    assert f"saved to {tmp_path / 'model.v1'}\n" in out and CRR.load(tmp_path / "model.v1").num_timesteps == 45
 
 
 def test_evaluate_uses_one_torch_thread_by_default():

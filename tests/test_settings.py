@@ -21,7 +21,7 @@ COMMON = [
     ("target_update_interval", 0, "target_update_interval must be a whole number >= 1"),
     ("tau", 0.0, r"tau must be in \(0, 1\], got 0.0"),
     ("gamma", 1.5, r"gamma must be in \[0, 1\], got 1.5"),
-    ("learning_rate", -1e-3, "learning_rate must be a finite number > 0"),
+    ("learning_rate", -1e-3, "learning_rate must be a finite number >= 0"),
     ("max_grad_norm", -1.0, r"max_grad_norm must be a finite number > 0 \(or None for no clipping\), got -1.0"),
     ("max_grad_norm", 0.0, "max_grad_norm must be a finite number > 0"),
     ("reward_scale", float("nan"), "reward_scale must be a finite number > 0, got nan"),
