@@ -14,6 +14,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from sb3_crr.acting import check_acting_mode
@@ -151,7 +152,8 @@ def evaluate(
 
     :param model: a trained CRR, or any model whose ``predict`` takes ``mode=`` (one of ``ACTING_MODES``)
     :param env: a VecEnv, an env, an env id (Dict observations kept when the model reads Dicts), or None: the
-        evaluation env of the model's dataset (``env_for_dataset(model.dataset, eval_env=True)``)
+        evaluation env of the model's dataset (``env_for_dataset(model.dataset, eval_env=True)``), else the env the
+        model was given (``model.get_env()``, e.g. by ``load(path, env=...)``), else a new env of ``model.env_id``
     :param n_episodes: episodes in all (spread over the VecEnv's envs)
     :param mode: the acting mode (see ``sb3_crr.acting.ACTING_MODES``); None: the model's own ``acting_mode``
     :param ref_scores: ``(ref_min_score, ref_max_score)`` for the normalised score; by default the model's dataset's
@@ -165,9 +167,10 @@ def evaluate(
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be a whole number of episodes >= 1, got {n_episodes!r}")
     if env is None:
-        env = _dataset_eval_env(model, seed)
+        env = _default_eval_env(model, seed)
     if isinstance(env, str):
         env = make_eval_env(env, seed=seed, flatten=not isinstance(model.observation_space, spaces.Dict))
+    check_env_fits(model, env)
     actor = model if mode is None else _ActingIn(model, check_acting_mode(mode))
     recorder = _SuccessRecorder()
     with acting_draws(model, seed):
@@ -209,12 +212,49 @@ def acting_draws(model: Any, seed: int | None) -> Iterator[None]:
         yield
 
 
-def _dataset_eval_env(model: Any, seed: int | None) -> VecEnv:
+def _default_eval_env(model: Any, seed: int | None) -> VecEnv | str:
+    """The env ``evaluate`` runs in when given none (see its ``env``)."""
     dataset = getattr(model, "dataset", None)
     env = env_for_dataset(dataset, eval_env=True) if dataset is not None else None
-    if env is None:
-        raise ValueError("env: None, and the model has no dataset that names its env; pass env=<id, env or VecEnv>.")
-    return make_eval_env(lambda: env, seed=seed)
+    if env is not None:
+        return make_eval_env(lambda: env, seed=seed)
+    given = model.get_env() if hasattr(model, "get_env") else None
+    if given is not None:
+        return given
+    if getattr(model, "env_id", None) is not None:
+        return model.env_id
+    raise ValueError(
+        "env: None, and the model has no env, no dataset that names one and no env id; pass env=<id, env or VecEnv>."
+    )
+
+
+def _space_shapes(space: spaces.Space) -> Any:
+    """What of a space a policy relies on: Box shapes (images channel-first, as SB3 feeds them), Discrete sizes, Dict keys."""
+    if isinstance(space, spaces.Dict):
+        return {key: _space_shapes(sub) for key, sub in space.spaces.items()}
+    if isinstance(space, spaces.Discrete):
+        return f"Discrete({int(space.n)})"
+    shape = tuple(space.shape or ())
+    if is_image_space(space, check_channels=True) and not is_image_space_channels_first(space):  # type: ignore[arg-type]
+        shape = (shape[-1], *shape[:-1])
+    return shape
+
+
+def check_env_fits(model: Any, env: gym.Env | VecEnv) -> None:
+    """
+    :raise ValueError: ``env``'s observations or actions do not have the shapes of ``model``'s spaces (bounds may
+        differ: a model trained from data alone has the data's)
+    """
+    for kind in ("observation", "action"):
+        expected, got = getattr(model, f"{kind}_space", None), getattr(env, f"{kind}_space", None)
+        if expected is None or got is None:
+            continue
+        if _space_shapes(got) != _space_shapes(expected):
+            named = getattr(model, "env_id", None)
+            raise ValueError(
+                f"env: its {kind} space {got} does not fit the model's {expected}; evaluate in the env the model was "
+                f"trained for{f' ({named})' if named else ''}, or one with the same spaces."
+            )
 
 
 class _SuccessRecorder:

@@ -36,6 +36,7 @@ from torch.utils._pytree import tree_map
 from sb3_crr.batched_linear import batched_linears
 from sb3_crr.offline import CHECK_INTERVAL, OfflineAlgorithm, check_log_interval
 from sb3_crr.precision import autocast, fp32_matmul_math, full_precision
+from sb3_crr.settings import check_count
 
 Model = TypeVar("Model", bound=OfflineAlgorithm)
 
@@ -77,6 +78,7 @@ def train_many(
     :param reset_num_timesteps: start each model's count from 0 (else continue)
     :return: the models, trained (the same objects)
     """
+    check_count("total_timesteps", total_timesteps, minimum=0, hint=" (the gradient steps each model runs)")
     check_log_interval(log_interval)
     for model in models:
         _check_trainable(model)
@@ -105,6 +107,7 @@ def train_many(
 
 def _check_trainable(model: OfflineAlgorithm) -> None:
     name = type(model).__name__
+    model._check_settings()
     if not (hasattr(model, "_step_inputs") and hasattr(model, "_step_losses")):
         raise TypeError(f"train_many: {name} does not split its step into _step_inputs and _step_losses; use learn().")
     if model.replay_buffer is None:

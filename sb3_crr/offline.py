@@ -317,6 +317,38 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if self.normalize_observations and not self._has_observation_statistics():
             self._set_observation_statistics()
 
+    def save_replay_buffer(self, path: str | os.PathLike | io.BufferedIOBase) -> None:
+        """
+        An offline model's replay buffer is its dataset: write that (``OfflineDataset.save``, ``.npz`` appended when
+        missing), for :meth:`load_replay_buffer` or ``load_dataset`` to read back.
+
+        :param path: the output file
+        """
+        if not isinstance(self.dataset, OfflineDataset):
+            raise ValueError(
+                f"{type(self).__name__} has no dataset to save (a loaded model holds none until set_dataset or "
+                "load(path, dataset=...))."
+            )
+        if isinstance(path, io.IOBase):
+            raise ValueError("save_replay_buffer: pass a file path; the dataset is written as one .npz file.")
+        self.dataset.save(path)
+
+    def load_replay_buffer(self, path: str | os.PathLike | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Learn from the dataset at ``path`` from now on: a file of :meth:`save_replay_buffer` (``.npz`` found when
+        omitted), or anything ``load_dataset`` reads (an SB3 replay buffer pickle among them); see :meth:`set_dataset`.
+
+        :param path: the file
+        :param truncate_last_traj: SB3's option for online buffers; an offline dataset's last episode is already
+            closed (a truncation), so it changes nothing
+        """
+        if isinstance(path, io.IOBase):
+            raise ValueError("load_replay_buffer: pass a file path (a .npz dataset or an SB3 replay buffer .pkl).")
+        found = os.fspath(path)
+        if not os.path.exists(found) and os.path.exists(f"{found}.npz"):
+            found = f"{found}.npz"
+        self.set_dataset(found)
+
     def _prepare_dataset(self, dataset: Any) -> OfflineDataset:
         """:return: ``dataset`` loaded, its images in the model's layout, checked against the model's spaces"""
         assert self.observation_space is not None and self.action_space is not None

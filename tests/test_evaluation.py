@@ -49,6 +49,22 @@ def test_evaluate_returns_per_episode_results_over_vec_envs(dataset):
         evaluate(model, env, n_episodes=2, mode="greedy")
 
 
+def test_evaluate_without_an_env_uses_the_models_and_refuses_one_whose_spaces_do_not_fit(dataset, tmp_path):
+    model = CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0)
+    model.save(tmp_path / "model")
+    loaded = CRR.load(tmp_path / "model", env=make_vec_env(BoxEnv, n_envs=1, seed=0))  # no dataset, no env id
+    assert evaluate(loaded, n_episodes=2, mode="deterministic").returns.shape == (2,)
+    with pytest.raises(ValueError, match="no env, no dataset that names one and no env id; pass env="):
+        evaluate(CRR.load(tmp_path / "model"), n_episodes=1)
+    with pytest.raises(ValueError, match=r"env: its observation space Box\(.*\(4,\).* does not fit the model's Box"):
+        evaluate(model, BoxEnv(obs_dim=4), n_episodes=1)
+    with pytest.raises(ValueError, match="env: its action space .* does not fit"):
+        evaluate(model, BoxEnv(action_dim=2), n_episodes=1)
+    wide = BoxEnv()
+    wide.observation_space = gym.spaces.Box(-10.0, 10.0, (3,), np.float32)  # other bounds, the same shape: it fits
+    assert evaluate(model, wide, n_episodes=1).returns.shape == (1,)
+
+
 def bandit_model(seed: int = 0) -> CRR:
     data = mixed_quality_dataset(200)
     return CRR("MlpPolicy", ContextualBandit(), dataset=data, batch_size=16, policy_kwargs=TINY, seed=seed)

@@ -184,6 +184,14 @@ def test_train_many_refuses_fp16_and_models_without_data():
     model.replay_buffer = None
     with pytest.raises(ValueError, match="has no dataset to learn from"):
         train_many([model], 1)
+    # a setting changed since the model was built is checked as learn checks it; and the step count is a count
+    model = make(0, dataset)
+    model.max_grad_norm = -1.0
+    with pytest.raises(ValueError, match="max_grad_norm must be a finite number > 0"):
+        train_many([make(1, dataset), model], 1)
+    with pytest.raises(ValueError, match="total_timesteps must be a whole number >= 0"):
+        train_many([make(1, dataset)], 2.5)
+    assert train_many([make(1, dataset)], 0)[0].num_timesteps == 0
 
 
 @pytest.mark.skipif(not precision.cpu_has_bf16_units(), reason="this CPU has no bfloat16 matrix units")

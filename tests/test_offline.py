@@ -107,3 +107,16 @@ def test_dict_data_with_a_key_the_env_lacks_is_an_error_naming_the_keys():
 
     with pytest.raises(DatasetError, match=r"keys \['a', 'b'\], the dataset has \['a', 'b', 'c'\]"):
         CRR("MultiInputPolicy", TwoKeys(), dataset=data, batch_size=8, policy_kwargs=TINY)
+
+
+def test_save_and_load_replay_buffer_round_trip_the_dataset(dataset, tmp_path):
+    model = CRR("MlpPolicy", None, dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0)
+    model.save_replay_buffer(tmp_path / "buffer")  # an offline model's replay buffer is its dataset: a .npz
+    model.save(tmp_path / "model")
+    loaded = CRR.load(tmp_path / "model")
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    for field in ("observations", "actions", "rewards", "terminations", "truncations"):
+        np.testing.assert_array_equal(getattr(loaded.dataset, field), getattr(dataset, field))
+    assert loaded.learn(3, reset_num_timesteps=False).num_timesteps == 3
+    with pytest.raises(ValueError, match="has no dataset to save"):
+        CRR.load(tmp_path / "model").save_replay_buffer(tmp_path / "nothing")

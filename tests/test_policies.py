@@ -160,3 +160,15 @@ def test_tanh_means_survive_save_and_load(tmp_path):
     loaded = CRR.load(tmp_path / "model")
     obs = th.randn(5, 3)
     assert loaded.actor.tanh_means and th.equal(loaded.actor(obs).means, model.actor(obs).means)
+
+
+def test_predict_refuses_nan_or_inf_observations_naming_the_rows(dataset):
+    model = CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0)
+    obs = np.zeros((4, 3), np.float32)
+    obs[2, 1], obs[3, 0] = np.nan, np.inf
+    with pytest.raises(ValueError, match=r"observation: NaN or inf in the observation\(s\) at batch rows \[2, 3\]"):
+        model.predict(obs, deterministic=True)
+    recurrent = CRR("MlpLstmPolicy", BoxEnv(), dataset=dataset, batch_size=4, sequence_length=5, policy_kwargs=TINY, seed=0)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        recurrent.predict(obs, episode_start=np.ones(4, bool), deterministic=True)
+    assert model.predict(obs[:2], deterministic=True)[0].shape == (2, 1)

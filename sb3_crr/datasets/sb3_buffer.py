@@ -36,8 +36,9 @@ def load_replay_buffer_file(path: str | os.PathLike, unscale_actions: bool = Tru
         ) from error
     if not isinstance(buffer, ReplayBuffer):
         raise DatasetError(
-            f"{path}: the pickle holds a {type(buffer).__name__}, not an SB3 ReplayBuffer; "
-            "write it with `model.save_replay_buffer(path)`."
+            f"{path}: the pickle holds a {type(buffer).__name__}, not an SB3 ReplayBuffer (written by an online SB3 "
+            "model's `save_replay_buffer`); an offline model of this package writes its dataset instead "
+            "(`model.save_replay_buffer(path)` or `model.dataset.save(path)`, a .npz file)."
         )
     dataset = from_replay_buffer(buffer, unscale_actions=unscale_actions)
     dataset.metadata["source"] = str(path)

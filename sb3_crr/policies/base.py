@@ -229,6 +229,7 @@ class OfflinePolicy(BasePolicy):
         mode = self.check_mode(mode) if mode is not None else (self.acting_mode if deterministic else self.sampling_mode)
         self.set_training_mode(False)
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        check_finite_observations(obs_tensor)
         with th.no_grad():
             actions = self.act(obs_tensor, mode).cpu().numpy().reshape((-1, *self.action_space.shape))
         return (actions if vectorized_env else actions.squeeze(axis=0)), state
@@ -237,3 +238,16 @@ class OfflinePolicy(BasePolicy):
         for name in self.trained_networks:
             getattr(self, name).set_training_mode(mode)
         self.training = mode
+
+
+def check_finite_observations(observations: PyTorchObs) -> None:
+    """:raise ValueError: a float observation holds NaN or inf (its action would be NaN or arbitrary), naming where"""
+    items = observations.items() if isinstance(observations, dict) else [("observation", observations)]
+    for name, tensor in items:
+        if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
+            rows = (~th.isfinite(tensor)).flatten(1).any(dim=1).nonzero().flatten().tolist()
+            where = f"{name}{'' if name == 'observation' else ' (key)'}"
+            raise ValueError(
+                f"{where}: NaN or inf in the observation(s) at batch rows {rows[:5]}; a policy cannot act on them. "
+                "Check the env or its preprocessing (e.g. a wrapper that divides by zero)."
+            )

@@ -28,6 +28,7 @@ from torch import nn
 
 from sb3_crr.acting import check_acting_mode, choose_actions
 from sb3_crr.networks import PAPER, LstmCore, LstmState, MlpNetwork, PaperNetwork, Torso, make_body
+from sb3_crr.policies.base import check_finite_observations
 from sb3_crr.policies.feedforward import CRRPolicy, DistributionalCritic, MixtureActor, NetArch
 
 
@@ -321,6 +322,7 @@ class RecurrentCRRPolicy(CRRPolicy):
         mode = check_acting_mode(mode) if mode is not None else (self.acting_mode if deterministic else "stochastic")
         self.set_training_mode(False)
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        check_finite_observations(obs_tensor)
         n_envs = next(iter(obs_tensor.values())).shape[0] if isinstance(obs_tensor, dict) else obs_tensor.shape[0]
         states = self._states_from_numpy(state, n_envs)
         if episode_start is not None:
