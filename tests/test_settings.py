@@ -112,3 +112,16 @@ def test_learn_takes_a_whole_number_of_steps_and_zero_runs_none(env, dataset):
         with pytest.raises(ValueError, match="total_timesteps must be a whole number >= 0 .*the gradient steps to run"):
             model.learn(bad)
     assert model.learn(np.int64(3)).num_timesteps == 3
+
+
+def test_a_file_whose_policy_kwargs_lack_the_cwp_settings_loads_with_the_policys_defaults(env, dataset, tmp_path):
+    from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+
+    build(CRR, env, dataset, cwp_beta=0.5).save(tmp_path / "model")
+    data, params, variables = load_from_zip_file(tmp_path / "model.zip")
+    del data["policy_kwargs"]["cwp_beta"]  # as a file saved before CRR passed it to its policy
+    save_to_zip_file(tmp_path / "old", data=data, params=params, pytorch_variables=variables)
+    old = CRR.load(tmp_path / "old", env=env)
+    assert old.cwp_beta == old.policy.cwp_beta == 1.0
+    old.cwp_beta = 0.25
+    assert old.policy.cwp_beta == 0.25
