@@ -65,6 +65,7 @@ class ExportablePolicy(nn.Module):
             if isinstance(layer, nn.ReLU):  # on (TorchScript's interpreter) can refuse them: export the plain form
                 layer.inplace = False
         self.mode = mode
+        self.eval()  # the wrapper too: tracers and exporters warn about a module left in training mode
         space = policy.observation_space
         self.keys = list(space.spaces) if isinstance(space, spaces.Dict) else None
 
@@ -167,6 +168,7 @@ def _onnx_export(module: ExportablePolicy, example: tuple[th.Tensor, ...], space
         dynamic_shapes=(tuple({0: "batch"} for _ in example),),
         dynamo=True,
         optimize=True,
+        external_data=False,  # one self-contained file (torch would write the weights beside it, in a .data file)
         verbose=False,
     )
 

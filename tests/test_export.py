@@ -35,9 +35,10 @@ def test_exported_deterministic_policy_gives_predicts_actions(model, fmt, tmp_pa
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript", "torch.export"])
 def test_an_exported_file_loads_by_its_content_whatever_its_name(model, fmt, tmp_path):
     obs = np.random.default_rng(1).standard_normal((4, 3)).astype(np.float32)
-    written = export_policy(model, tmp_path / "policy.v2", fmt, mode="deterministic")
-    assert written == tmp_path / "policy.v2"  # a name with a suffix is kept as given
-    renamed = written.rename(tmp_path / "policy.bin")
+    written = export_policy(model, tmp_path / "out" / "policy.v2", fmt, mode="deterministic")
+    assert written == tmp_path / "out" / "policy.v2"  # a name with a suffix is kept as given
+    assert [path.name for path in (tmp_path / "out").iterdir()] == ["policy.v2"]  # one self-contained file
+    renamed = written.rename(tmp_path / "policy.bin")  # moved elsewhere and renamed, it still loads
     np.testing.assert_allclose(load_exported(renamed)(obs), model.predict(obs, mode="deterministic")[0], atol=1e-5)
     with pytest.raises(FileNotFoundError, match="no such exported policy"):
         load_exported(tmp_path / "missing.onnx")
