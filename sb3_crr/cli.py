@@ -218,18 +218,26 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 def _judge_on_dataset(model: Any, args: argparse.Namespace) -> None:
     """Print the dataset metrics and the FQE estimate of ``model`` on the dataset ``args.ope``."""
+    from gymnasium import spaces
+
     from sb3_crr.datasets import load_dataset
     from sb3_crr.ope import FQE, dataset_metrics
 
     dataset = load_dataset(args.ope)
     gamma = model.gamma
     print(f"dataset: {dataset}")
-    mode = model.policy.acting_mode
-    print(f"dataset metrics (the model's critic, acting {mode!r}; gamma={gamma}, the dataset's reward units):")
-    for name, value in dataset_metrics(model, dataset).items():
-        print(f"  {name:<20} {value:.4g}")
+    mode = args.mode or model.policy.acting_mode
+    if not getattr(model, "critic_is_trained", True):  # a BC model that trained without its critic
+        print("dataset metrics    skipped: they read the critic, which this BC model's last gradient steps skipped")
+    else:
+        print(f"dataset metrics (the model's critic, acting {mode!r}; gamma={gamma}, the dataset's reward units):")
+        for name, value in dataset_metrics(model, dataset, mode=args.mode).items():
+            print(f"  {name:<20} {value:.4g}")
+    if not isinstance(dataset.action_space, spaces.Box):
+        print(f"FQE                skipped: it fits a critic of Box actions, the dataset has {dataset.action_space}")
+        return
     start = time.time()
-    fqe = FQE(model, dataset, seed=args.seed, device=args.device).fit(args.fqe_steps)
+    fqe = FQE(model, dataset, seed=args.seed, device=args.device, mode=args.mode).fit(args.fqe_steps)
     values = fqe.initial_state_values()
     print(
         f"FQE ({args.fqe_steps} gradient steps, {time.time() - start:.0f} s): initial-state value {values.mean():.2f} "

@@ -415,6 +415,11 @@ class CRR(OfflineAlgorithm):
             self.check_critic_trained(f"acting mode {acting!r} ranks actions with the critic")
         return self.policy.predict(observation, state, episode_start, deterministic, mode=mode)
 
+    @property
+    def critic_is_trained(self) -> bool:
+        """Whether the critic values the policy: False for a BC model whose last gradient steps skipped it."""
+        return not self._critic_skipped_steps
+
     def check_critic_trained(self, use: str = "this use of the critic") -> None:
         """
         :param use: what needs the critic, for the message
@@ -422,7 +427,7 @@ class CRR(OfflineAlgorithm):
             the acting mode uses it), so the critic does not value the policy (predict with a CWP mode, export, the
             dataset metrics)
         """
-        if self._critic_skipped_steps:
+        if not self.critic_is_trained:
             raise ValueError(
                 f"{use}, but this BC model skipped the critic for {self._critic_skipped_steps} gradient steps, its "
                 "last (filter='bc' trains it only when the acting mode uses it), so the critic does not value the "

@@ -14,12 +14,12 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from sb3_crr.acting import check_acting_mode
 from sb3_crr.datasets.dataset import SUCCESS_KEYS
 from sb3_crr.envs import env_for_dataset, make_env
+from sb3_crr.offline import channels_first_space
 from sb3_crr.settings import is_count
 
 
@@ -230,14 +230,12 @@ def _default_eval_env(model: Any, seed: int | None) -> VecEnv | str:
 
 def _space_shapes(space: spaces.Space) -> Any:
     """What of a space a policy relies on: Box shapes (images channel-first, as SB3 feeds them), Discrete sizes, Dict keys."""
+    space = channels_first_space(space)
     if isinstance(space, spaces.Dict):
         return {key: _space_shapes(sub) for key, sub in space.spaces.items()}
     if isinstance(space, spaces.Discrete):
         return f"Discrete({int(space.n)})"
-    shape = tuple(space.shape or ())
-    if is_image_space(space, check_channels=True) and not is_image_space_channels_first(space):  # type: ignore[arg-type]
-        shape = (shape[-1], *shape[:-1])
-    return shape
+    return tuple(space.shape or ())
 
 
 def check_env_fits(model: Any, env: gym.Env | VecEnv) -> None:

@@ -217,7 +217,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             support_multi_env=True,
         )
         if self.env is None and isinstance(dataset, OfflineDataset):  # training needs no simulator: the data's spaces
-            self.observation_space = _channels_first_space(dataset.observation_space)
+            self.observation_space = channels_first_space(dataset.observation_space)
             self.action_space = dataset.action_space
             if not isinstance(self.action_space, supported_action_spaces):
                 raise ValueError(
@@ -352,7 +352,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     def _prepare_dataset(self, dataset: Any) -> OfflineDataset:
         """:return: ``dataset`` loaded, its images in the model's layout, checked against the model's spaces"""
         assert self.observation_space is not None and self.action_space is not None
-        dataset = _channels_first(load_dataset(dataset), self.observation_space)
+        dataset = channels_first_dataset(load_dataset(dataset), self.observation_space)
         dataset.check_spaces(self.observation_space, self.action_space)
         return dataset
 
@@ -972,16 +972,16 @@ def _default_dataset(env_id: str | None) -> OfflineDataset:
     return load_embedded(env_id)
 
 
-def _channels_first_space(space: spaces.Space) -> spaces.Space:
+def channels_first_space(space: spaces.Space) -> spaces.Space:
     """The space as SB3 sees an image env through ``VecTransposeImage``: channel-last image spaces become CHW."""
     if isinstance(space, spaces.Dict):
-        return spaces.Dict({key: _channels_first_space(sub) for key, sub in space.spaces.items()})
+        return spaces.Dict({key: channels_first_space(sub) for key, sub in space.spaces.items()})
     if is_image_space(space, check_channels=True) and not is_image_space_channels_first(space):  # type: ignore[arg-type]
         return VecTransposeImage.transpose_space(space)  # type: ignore[arg-type]
     return space
 
 
-def _channels_first(dataset: OfflineDataset, observation_space: spaces.Space) -> OfflineDataset:
+def channels_first_dataset(dataset: OfflineDataset, observation_space: spaces.Space) -> OfflineDataset:
     """
     SB3 wraps image envs in ``VecTransposeImage`` (HWC → CHW); give channel-last image data the same layout, once.
     """

@@ -16,6 +16,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
 from stable_baselines3.common.utils import get_device, obs_as_tensor, set_random_seed
 
@@ -23,9 +24,11 @@ from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
 from sb3_crr.datasets import OfflineDataset, implied_support, load_dataset, observation_statistics
 from sb3_crr.datasets.dataset import ObsArray
-from sb3_crr.offline import resolve_normalization
+from sb3_crr.encoders import PixelEncoder
+from sb3_crr.offline import channels_first_dataset, channels_first_space, resolve_normalization
 from sb3_crr.policies import DistributionalCritic
 from sb3_crr.resume import sampler_seed
+from sb3_crr.settings import check_count, check_real
 
 SPLIT_BY = ("episode",)
 #: The dataset metrics of :func:`dataset_metrics`, logged as ``ope/<name>``.
@@ -68,17 +71,21 @@ def split_dataset(
 
 
 # ---------------------------------------------------------------------- the pieces: actors, Q functions, batches
-def as_actor(policy: Any, deterministic: bool = True) -> Actor:
+def as_actor(policy: Any, deterministic: bool = True, mode: str | None = None) -> Actor:
     """
     :param policy: an SB3 model or policy (anything with ``predict(obs, deterministic=...)``), or a function from a
         batch of observations to a batch of actions
     :param deterministic: passed to ``predict``
+    :param mode: an acting mode of this package's models (``predict(obs, mode=...)``), instead of ``deterministic``
     :return: a function from a batch of observations to a ``(B, *action_shape)`` array of actions
     """
+    if mode is not None and not hasattr(policy, "predict"):
+        raise ValueError(f"mode={mode!r}: a function of observations has no acting modes; pass the model instead.")
+    acting = {"deterministic": deterministic} if mode is None else {"mode": mode}
     if hasattr(policy, "predict"):
 
         def act(obs: ObsArray) -> np.ndarray:
-            actions, state = policy.predict(obs, deterministic=deterministic)
+            actions, state = policy.predict(obs, **acting)
             if state is not None:
                 raise ValueError(
                     f"policy: a {type(policy).__name__} with a recurrent policy acts from its memory of the episode, "
@@ -152,7 +159,7 @@ def _in_batches(function: Callable[[np.ndarray], np.ndarray], indices: np.ndarra
 
 
 # ---------------------------------------------------------------------- dataset metrics
-def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096) -> dict[str, float]:
+def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096, mode: str | None = None) -> dict[str, float]:
     """
     Metrics of a model on a dataset that need no env (d3rlpy's evaluators have the same definitions). With π the
     model's ``predict(obs, deterministic=True)`` (for CRR: its ``acting_mode``), Q its critic and transitions
@@ -172,13 +179,15 @@ def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096) -> dict[st
     :param dataset: an ``OfflineDataset`` or anything ``load_dataset`` reads (e.g. the validation side of
         :func:`split_dataset`)
     :param batch_size: observations per forward pass
+    :param mode: π acts by this acting mode instead (``predict(obs, mode=mode)``)
     :return: the metrics named in ``METRICS``
     """
+    check_count("batch_size", batch_size)
     dataset = load_dataset(dataset)
     if hasattr(model, "check_critic_trained"):  # a BC model whose critic skipped its last steps
         model.check_critic_trained("the dataset metrics value the policy with the critic")
     check_fits(dataset, model)
-    act, q_function = as_actor(model), model_q_function(model)
+    act, q_function = as_actor(model, mode=mode), model_q_function(model)
     observations, actions = dataset.observations, dataset.actions
     rows = dataset.observation_rows()
     all_rows = np.arange(dataset.n_transitions + dataset.n_episodes)
@@ -217,8 +226,8 @@ class DatasetMetricsCallback(BaseCallback):
 
     def __init__(self, dataset: Any, eval_freq: int = 1000, batch_size: int = 4096, verbose: int = 0) -> None:
         super().__init__(verbose)
-        if eval_freq < 1:
-            raise ValueError(f"eval_freq: {eval_freq} must be >= 1 (calls between two measurements).")
+        check_count("eval_freq", eval_freq, hint=" (calls between two measurements)")
+        check_count("batch_size", batch_size, hint=" (observations per forward pass)")
         self.dataset = load_dataset(dataset)
         self.eval_freq = eval_freq
         self.batch_size = batch_size
@@ -256,6 +265,8 @@ class FQE:
     :param deterministic: evaluate ``predict(obs, deterministic=True)``; with False, the policy's stochastic actions
         through ``n_action_samples`` draws at each observation (drawn once), averaged in the target
     :param n_action_samples: draws of a stochastic policy's action per observation
+    :param mode: evaluate the policy acting by this acting mode of this package's models (``predict(obs,
+        mode=...)``) instead of ``deterministic``; a mode that draws at random is drawn ``n_action_samples`` times
     :param learning_rate: Adam's learning rate
     :param batch_size: transitions per gradient step
     :param target_update_interval: gradient steps per FQE iteration (between two copies into the target)
@@ -277,6 +288,7 @@ class FQE:
         gamma: float | None = None,
         deterministic: bool = True,
         n_action_samples: int = 1,
+        mode: str | None = None,
         learning_rate: float = 1e-4,
         batch_size: int = 256,
         target_update_interval: int = 100,
@@ -288,8 +300,12 @@ class FQE:
         seed: int | None = 0,
         device: th.device | str = "auto",
     ) -> None:
-        if n_action_samples < 1 or batch_size < 1 or target_update_interval < 1:
-            raise ValueError("n_action_samples, batch_size and target_update_interval must be >= 1.")
+        for name, count in (("n_action_samples", n_action_samples), ("batch_size", batch_size)):
+            check_count(name, count)
+        check_count("target_update_interval", target_update_interval)
+        if gamma is not None:
+            check_real("gamma", gamma, 0.0, 1.0)
+        check_real("learning_rate", learning_rate, 0.0, high_open=True)
         if seed is not None:
             set_random_seed(seed)
         self.dataset = load_dataset(dataset)
@@ -299,32 +315,43 @@ class FQE:
         self.target_update_interval = target_update_interval
         self.device = get_device(device)
         self.n_updates = 0
-        self.critic = self._make_critic([256, 256] if net_arch is None else net_arch, n_atoms, v_min, v_max)
         space = self.dataset.observation_space
-        if resolve_normalization(normalize_observations, space) and isinstance(space, spaces.Box):
-            mean, std = observation_statistics(self.dataset)
+        assert space is not None  # an OfflineDataset always has its spaces
+        # the critic's copy of the data: images channel-first, as SB3's extractors take them (the policy acts on the
+        # dataset as it is: its predict transposes images itself)
+        self._critic_data = channels_first_dataset(self.dataset, channels_first_space(space))
+        self.critic = self._make_critic([256, 256] if net_arch is None else net_arch, n_atoms, v_min, v_max)
+        if resolve_normalization(normalize_observations, space):
+            if not isinstance(space, spaces.Box):
+                raise ValueError(
+                    "normalize_observations supports Box observations only (the critic scales images by 1/255 itself); "
+                    "normalise Dict observations yourself, or drop it."
+                )
+            mean, std = observation_statistics(self._critic_data)
             assert isinstance(mean, np.ndarray) and isinstance(std, np.ndarray)  # a Box's statistics are arrays
             self.critic.normalizer.set_statistics(mean, std)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.optimizer = th.optim.Adam(self.critic.parameters(), lr=learning_rate)
-        self.buffer = OfflineReplayBuffer(self.dataset, device=self.device, gamma=self.gamma, seed=sampler_seed(seed))
-        draws = 1 if deterministic else n_action_samples
-        actions = self._policy_actions(as_actor(policy, deterministic), draws)  # (draws, N + E, *action_shape)
+        self.buffer = OfflineReplayBuffer(self._critic_data, device=self.device, gamma=self.gamma, seed=sampler_seed(seed))
+        draws = 1 if deterministic and mode is None else n_action_samples
+        actions = self._policy_actions(as_actor(policy, deterministic, mode), draws)  # (draws, N + E, *action_shape)
         self._next_actions = actions[:, th.as_tensor(self.dataset.observation_rows() + 1, device=self.device)]
         self._start_actions = actions[:, th.as_tensor(self.dataset.episode_start_rows(), device=self.device)]
 
     def _make_critic(
         self, net_arch: list[int] | str, n_atoms: int, v_min: float | None, v_max: float | None
     ) -> DistributionalCritic:
-        observation_space, action_space = self.dataset.observation_space, self.dataset.action_space
+        observation_space, action_space = self._critic_data.observation_space, self._critic_data.action_space
         if not isinstance(action_space, spaces.Box):
             raise ValueError(f"FQE needs a continuous (Box) action space, the dataset has {action_space}.")
         if n_atoms > 1 and (v_min is None or v_max is None):
             implied = implied_support(self.dataset, self.gamma)
             v_min, v_max = implied[0] if v_min is None else v_min, implied[1] if v_max is None else v_max
         assert observation_space is not None  # an OfflineDataset always has its spaces
-        if isinstance(observation_space, spaces.Dict):
-            extractor: BaseFeaturesExtractor = CombinedExtractor(observation_space)
+        if isinstance(observation_space, spaces.Dict) and any(map(is_image_space, observation_space.spaces.values())):
+            extractor: BaseFeaturesExtractor = PixelEncoder(observation_space)  # images of any size (NatureCNN: >= 36)
+        elif isinstance(observation_space, spaces.Dict):
+            extractor = CombinedExtractor(observation_space)
         else:
             extractor = FlattenExtractor(observation_space)
         critic = DistributionalCritic(
@@ -363,6 +390,7 @@ class FQE:
         :param n_steps: gradient steps
         :return: self
         """
+        check_count("n_steps", n_steps, minimum=0)
         critic, target = self.critic, self.critic_target
         critic.set_training_mode(True)
         for _ in range(n_steps):
@@ -402,7 +430,7 @@ class FQE:
     def initial_state_values(self) -> np.ndarray:
         """:return: ``(E,)`` the fitted Q(s_0, π(s_0)) at each episode's first observation: discounted values."""
         self.critic.set_training_mode(False)
-        obs = obs_as_tensor(take_rows(self.dataset.observations, self.dataset.episode_start_rows()), self.device)
+        obs = obs_as_tensor(take_rows(self._critic_data.observations, self.dataset.episode_start_rows()), self.device)
         return self._q(self.critic, obs, self._start_actions).mean(dim=0).cpu().numpy().astype(np.float64)
 
     def initial_state_value(self) -> float:

@@ -268,6 +268,29 @@ def test_evaluate_ope_prints_fqe_and_the_metrics_without_an_env(tmp_path, capsys
     assert "episode returns" not in out  # no env evaluation was run
 
 
+def test_evaluate_ope_acts_by_mode_and_says_what_it_skips_for_discrete_and_bc_models(tmp_path, capsys) -> None:
+    from tests.test_discrete import DiscreteBandit, mostly_wrong_dataset
+
+    dataset = make_dataset(n_episodes=3, length=10)
+    dataset.save(tmp_path / "validation.npz")
+    CRR("MlpPolicy", BoxEnv(), dataset=dataset, batch_size=16, policy_kwargs=TINY, seed=0).save(tmp_path / "crr")
+    ope = ["--ope", str(tmp_path / "validation.npz"), "--fqe-steps", "5"]
+    assert cli_main(["evaluate", str(tmp_path / "crr.zip"), *ope, "--mode", "deterministic"]) == 0
+    assert "acting 'deterministic'" in capsys.readouterr().out  # not the model's own cwp
+    bc = CRR("MlpPolicy", BoxEnv(), dataset=dataset, filter="bc", batch_size=16, policy_kwargs=TINY, seed=0).learn(3)
+    bc.save(tmp_path / "bc")
+    assert cli_main(["evaluate", str(tmp_path / "bc.zip"), *ope]) == 0
+    out = capsys.readouterr().out
+    assert "dataset metrics    skipped: they read the critic" in out and "FQE (5 gradient steps" in out
+    discrete = mostly_wrong_dataset(40)
+    discrete.save(tmp_path / "discrete.npz")
+    CRR("MlpPolicy", DiscreteBandit(), dataset=discrete, batch_size=16, policy_kwargs=TINY, seed=0).save(tmp_path / "dqn")
+    argv = ["evaluate", str(tmp_path / "dqn.zip"), "--ope", str(tmp_path / "discrete.npz"), "--fqe-steps", "5"]
+    assert cli_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "action_difference" in out and "FQE                skipped: it fits a critic of Box actions" in out
+
+
 def test_dataset_metrics_of_a_discrete_crr_read_the_taken_actions_q_and_the_disagreement_rate() -> None:
     from tests.test_discrete import DiscreteBandit, mostly_wrong_dataset
 
@@ -312,3 +335,25 @@ def test_fqe_leaves_image_observations_to_their_own_scaling_and_refuses_to_stand
         FQE(zero, images, net_arch=[8], gamma=0.9, normalize_observations=True)
     with pytest.raises(ValueError, match="would scale them twice"):
         CRR("CnnPolicy", None, dataset=images, normalize_observations=True)
+
+
+def test_fqe_on_channel_last_dict_frames_smaller_than_natures_cnn_takes() -> None:
+    rng = np.random.default_rng(0)
+    n_episodes, length = 2, 4
+    truncations = np.zeros(n_episodes * length, bool)
+    truncations[length - 1 :: length] = True
+    n_obs = n_episodes * (length + 1)
+    space = spaces.Dict(
+        {"camera": spaces.Box(0, 255, (16, 16, 3), np.uint8), "proprio": spaces.Box(-np.inf, np.inf, (2,), np.float32)}
+    )
+    frames = OfflineDataset(
+        {"camera": rng.integers(0, 255, (n_obs, 16, 16, 3), dtype=np.uint8), "proprio": rng.standard_normal((n_obs, 2))},
+        rng.uniform(-1, 1, (n_episodes * length, 1)).astype(np.float32), rng.random(n_episodes * length),
+        np.zeros(n_episodes * length, bool), truncations,
+        observation_space=space, action_space=spaces.Box(-1, 1, (1,), np.float32),
+    )  # fmt: skip
+    zero = lambda obs: np.zeros((len(obs["proprio"]), 1), np.float32)  # noqa: E731
+    fqe = FQE(zero, frames, net_arch=[8], gamma=0.9, batch_size=4).fit(3)  # channel-last 16x16: NatureCNN needs 36
+    assert fqe.initial_state_values().shape == (n_episodes,) and np.isfinite(fqe.initial_state_values()).all()
+    with pytest.raises(ValueError, match="normalize_observations supports Box observations only"):
+        FQE(zero, frames, net_arch=[8], gamma=0.9, normalize_observations=True)
