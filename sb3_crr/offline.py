@@ -889,10 +889,10 @@ def load_model(path: str | os.PathLike, device: th.device | str = "auto", **kwar
     import sb3_crr  # every algorithm of the package defined, so that the name the file holds resolves
 
     path = _model_path(path)  # the class's load checks the file whole
-    return (_saved_algorithm(path) or sb3_crr.CRR).load(path, device=device, **kwargs)
+    return (saved_algorithm(path) or sb3_crr.CRR).load(path, device=device, **kwargs)
 
 
-def _saved_algorithm(path: pathlib.Path) -> type[OfflineAlgorithm] | None:
+def saved_algorithm(path: pathlib.Path) -> type[OfflineAlgorithm] | None:
     """:return: this package's algorithm that a saved model names, or None (an older file, or not one SB3 can read)"""
     try:
         with zipfile.ZipFile(path) as archive:
@@ -904,7 +904,7 @@ def _saved_algorithm(path: pathlib.Path) -> type[OfflineAlgorithm] | None:
 
 def _check_saved_algorithm(path: pathlib.Path, cls: type) -> None:
     """:raise ValueError: ``path`` holds another of this package's algorithms than ``cls`` (or a subclass of it) loads."""
-    saved = _saved_algorithm(path)
+    saved = saved_algorithm(path)
     if saved is not None and not issubclass(cls, saved):
         raise ValueError(
             f"{path} holds a {saved.__name__} model, which {cls.__name__}.load cannot read; "

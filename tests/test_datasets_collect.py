@@ -54,6 +54,17 @@ def test_rollout_policy_runs_whole_episodes_per_noise_level(tmp_path):
     np.testing.assert_allclose(dataset.actions[0], model.predict(first, deterministic=True)[0], atol=1e-6)
 
 
+def test_rollouts_of_this_packages_models_name_their_class_and_discrete_ones_refuse_gaussian_noise(tmp_path):
+    from sb3_crr import CRR
+
+    discrete = collect_replay("CartPole-v1", 60, "DQN", hyperparams=dict(learning_starts=20, batch_size=16))[0]
+    CRR("MlpPolicy", "CartPole-v1", dataset=discrete, batch_size=16, policy_kwargs=dict(net_arch=[16])).save(tmp_path / "m")
+    dataset = rollout_policy(tmp_path / "m.zip", "CartPole-v1", 30, (0.0,), progress_bar=False)
+    assert dataset.metadata["behaviour_algo"] == "CRR" and dataset.n_transitions >= 30  # not a TD3 that loaded it
+    with pytest.raises(ValueError, match=r"Gaussian action noise needs Box actions, CartPole-v1 has Discrete\(2\)"):
+        rollout_policy(tmp_path / "m.zip", "CartPole-v1", 30, (0.0, 0.1), progress_bar=False)
+
+
 def test_the_collect_command_writes_a_dataset_that_info_describes(tmp_path, capsys):
     args = ["--env", ENV_ID, "--steps", "60", "--out", str(tmp_path / "walk"), "--net-arch", "16", "16"]
     main([*args, "--learning-starts", "30", "--no-progress-bar"])

@@ -208,7 +208,8 @@ def rollout_policy(
     The steps are split evenly between the noise levels; each level runs whole episodes until its share is reached
     (so the dataset may hold a few more steps than asked).
 
-    :param policy: an SB3 model or the path of its ``.zip`` (SAC, TD3, DDPG, PPO, A2C, TQC)
+    :param policy: an SB3 model or the path of its ``.zip`` (SAC, TD3, DDPG, PPO, A2C, DQN, TQC, or one of this
+        package's models, loaded as the class its file names); Discrete actions take noise level 0 only
     :param env_id: the env to roll out on
     :param steps: total env steps
     :param noise_levels: std of the Gaussian noise added to the actions, as a fraction of the half-range of the
@@ -223,8 +224,15 @@ def rollout_policy(
         raise ValueError("noise_levels: give at least one noise level (0.0 for the policy as it is).")
     model = _load_model(policy) if not isinstance(policy, BaseAlgorithm) else policy
     env = _make_env(env_id, seed, env_kwargs)
-    assert isinstance(env.action_space, spaces.Box), "rollout_policy adds Gaussian noise: it needs a Box action space"
-    low, high = env.action_space.low, env.action_space.high
+    if not isinstance(env.action_space, spaces.Box) and any(level > 0 for level in noise_levels):
+        env.close()
+        raise ValueError(
+            f"noise_levels {list(noise_levels)}: Gaussian action noise needs Box actions, {env_id} has "
+            f"{env.action_space}; roll out with noise level 0 only (--noise-levels 0), or collect epsilon-greedily "
+            "(python -m sb3_crr collect --algo DQN)."
+        )
+    box = isinstance(env.action_space, spaces.Box)
+    low, high = (env.action_space.low, env.action_space.high) if box else (None, None)
     rng = np.random.default_rng(seed)
     observations, actions, rewards, terminations, truncations, levels = [], [], [], [], [], []
     success_log = _SuccessLog()
@@ -239,9 +247,10 @@ def rollout_policy(
             ended = False
             while not ended:
                 action, _ = model.predict(obs, deterministic=deterministic)
-                if level > 0:
-                    action = action + rng.normal(0.0, level, size=action.shape) * (high - low) / 2.0
-                action = np.clip(action, low, high).astype(env.action_space.dtype)
+                if box:
+                    if level > 0:
+                        action = action + rng.normal(0.0, level, size=action.shape) * (high - low) / 2.0
+                    action = np.clip(action, low, high).astype(env.action_space.dtype)
                 next_obs, reward, terminated, truncated, info = env.step(action)
                 success_log.record(info)
                 observations.append(obs)
@@ -287,9 +296,11 @@ def rollout_policy(
 def _load_model(path: str | os.PathLike) -> BaseAlgorithm:
     import zipfile
 
-    from stable_baselines3 import A2C, DDPG, PPO
+    from stable_baselines3 import A2C, DDPG, DQN, PPO
 
-    candidates: list[type[BaseAlgorithm]] = [SAC, TD3, DDPG, PPO, A2C]
+    from sb3_crr.offline import load_model, saved_algorithm
+
+    candidates: list[type[BaseAlgorithm]] = [SAC, TD3, DDPG, PPO, A2C, DQN]
     try:
         from sb3_contrib import TQC
 
@@ -301,6 +312,8 @@ def _load_model(path: str | os.PathLike) -> BaseAlgorithm:
         raise FileNotFoundError(f"--policy {path}: no such model file; pass the .zip written by model.save().")
     if not zipfile.is_zipfile(path):
         raise ValueError(f"--policy {path}: not an SB3 model .zip (written by model.save()).")
+    if saved_algorithm(path) is not None:  # this package's models name their class (SB3's do not)
+        return load_model(path, device="cpu")
     errors = []
     for algo in candidates:
         try:
