@@ -281,9 +281,22 @@ class OfflineReplayBuffer:
         goals[chosen.to(goals.device)] = self._out(achieved[obs_rows[chosen] + offsets]).to(goals.dtype)
         chosen = chosen.to(self.device)
         next_achieved = samples.next_observations["achieved_goal"][chosen]
-        new_rewards = self.relabel(next_achieved.cpu().numpy(), goals[chosen].cpu().numpy(), [{} for _ in range(len(chosen))])
+        new_rewards = np.asarray(
+            self.relabel(next_achieved.cpu().numpy(), goals[chosen].cpu().numpy(), [{} for _ in range(len(chosen))])
+        )
+        if new_rewards.size != len(chosen) or not np.issubdtype(new_rewards.dtype, np.number):
+            raise ValueError(
+                f"relabel: {getattr(self.relabel, '__qualname__', self.relabel)} returned {new_rewards.dtype} of shape "
+                f"{new_rewards.shape} for {len(chosen)} goals; it must return one reward per goal (a batch of "
+                "achieved and desired goals in, a 1-d array of rewards out, as gymnasium-robotics' compute_reward)."
+            )
+        if not np.isfinite(new_rewards).all():
+            raise ValueError(
+                f"relabel: {getattr(self.relabel, '__qualname__', self.relabel)} returned NaN or inf rewards; a "
+                "critic cannot learn from them. Check the function on the dataset's goals."
+            )
         rewards = samples.rewards.clone()
-        rewards[chosen, 0] = th.as_tensor(np.asarray(new_rewards), dtype=rewards.dtype, device=self.device).reshape(-1)
+        rewards[chosen, 0] = th.as_tensor(new_rewards, dtype=rewards.dtype, device=self.device).reshape(-1)
         return samples._replace(
             observations={**samples.observations, "desired_goal": goals},
             next_observations={**samples.next_observations, "desired_goal": goals},

@@ -257,6 +257,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         check_positive("reward_scale", self.reward_scale)
         if self.on_nonfinite not in NONFINITE_ACTIONS:
             raise ValueError(f"on_nonfinite must be one of {NONFINITE_ACTIONS}, got {self.on_nonfinite!r}")
+        if getattr(self, "relabelled_with", None) is not None:  # relabelled rewards are one-step rewards
+            for name in ("n_step", "k_step"):
+                if getattr(self, name, 1) != 1:
+                    raise ValueError(
+                        f"{name}={getattr(self, name)}: goal relabelling ({self.relabelled_with}) recomputes one-step "
+                        f"rewards only, so a multi-step return would mix in rewards for other goals; use {name}=1 with "
+                        "relabelling, or relabel=None."
+                    )
 
     def _setup_model(self) -> None:
         self._check_settings()
@@ -725,10 +733,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             )
         else:
             checkpoint = "No checkpoint was saved (CheckpointCallback saves some)."
+        skip = (
+            "" if self.on_nonfinite == "skip" else ", or on_nonfinite='skip' to skip such minibatches"
+        )  # with skip on, every minibatch of the interval was skipped: skipping is no fix
         return (
             f"{name}: training diverged {problem}. {last} {checkpoint} Fixes: a lower learning_rate, max_grad_norm "
-            "(e.g. 40), rewards within the critic's support (reward_scale, v_min/v_max), or on_nonfinite='skip' to "
-            "skip such minibatches."
+            f"(e.g. 40), rewards within the critic's support (reward_scale, v_min/v_max){skip}."
         )
 
     @th.no_grad()
@@ -826,6 +836,16 @@ BUFFER_OPTIONS = ("relabel", "relabel_ratio")
 def check_buffer_options(options: dict[str, Any] | None) -> dict[str, Any]:
     """:return: a copy of ``replay_buffer_kwargs``; :raise ValueError: for a key the buffer does not take from the user."""
     options = dict(options or {})
+    if options.get("relabel") is not None and not callable(options["relabel"]):
+        raise ValueError(
+            f"replay_buffer_kwargs: relabel must be a function, compute_reward(achieved_goal, desired_goal, info) "
+            f"(e.g. env.unwrapped.compute_reward), got {options['relabel']!r}"
+        )
+    if "relabel_ratio" in options and options.get("relabel") is None:
+        raise ValueError(
+            "replay_buffer_kwargs: relabel_ratio without relabel relabels nothing; pass relabel=... (the env's "
+            "compute_reward) as well, or drop relabel_ratio."
+        )
     unknown = sorted(set(options) - set(BUFFER_OPTIONS))
     if unknown:
         raise ValueError(

@@ -78,6 +78,12 @@ def test_arrays_of_different_lengths_are_an_error_naming_the_field(field):
         OfflineDataset(dataset.observations, dataset.actions, **arrays)
 
 
+def test_rewards_in_one_column_are_an_error_naming_the_reshape():
+    dataset = make_dataset()
+    with pytest.raises(DatasetError, match=r"rewards: shape \(10, 1\), one column of 10 rows.*rewards.reshape\(-1\)"):
+        dataclasses.replace(dataset, rewards=dataset.rewards[:, None])
+
+
 def test_observation_rows_not_matching_the_episodes_are_an_error_naming_observations():
     dataset = make_dataset()
     with pytest.raises(DatasetError, match="observations.*rows"):
@@ -338,3 +344,13 @@ def test_metadata_with_numpy_values_saves_as_plain_json_and_other_objects_are_a_
     assert OfflineDataset.load(tmp_path / "d.npz").metadata == {"gamma": 0.5, "n": 3, "seeds": [0, 1]}
     with pytest.raises(DatasetError, match="metadata: .* saved as JSON"):
         dataclasses.replace(dataset, metadata={"policy": object()}).save(tmp_path / "e.npz")
+
+
+def test_the_summary_names_the_horizon_behind_the_critic_support():
+    from sb3_crr.datasets.info import describe
+
+    terminating = make_dataset(lengths=(3, 5, 2), terminated=(True, True, True))
+    assert "v_max >= " in describe(terminating) and "r (1 - gamma^T) / (1 - gamma), T = 5: every episode" in describe(
+        terminating
+    )
+    assert "(gamma=0.99: r / (1 - gamma))" in describe(make_dataset())

@@ -198,6 +198,11 @@ class OfflineDataset:
         n = len(self.actions)
         if n == 0:
             raise DatasetError("actions: the dataset is empty (0 transitions); pass a dataset with at least one step.")
+        if self.rewards.shape == (n, 1):
+            raise DatasetError(
+                f"rewards: shape {self.rewards.shape}, one column of {n} rows; the dataset takes a 1-d array of length "
+                f"{n} (one value per transition): pass rewards.reshape(-1)."
+            )
         if self.rewards.ndim != 1 or len(self.rewards) != n:
             raise DatasetError(
                 f"rewards: shape {self.rewards.shape} does not match actions' {n} transitions; it must be a 1-d array of "

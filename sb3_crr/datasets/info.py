@@ -58,7 +58,11 @@ def describe(dataset: OfflineDataset, gamma: float = 0.99) -> str:
     if successes is not None:
         lines.append(f"success rate     {successes.mean():.3f} (episodes whose last step reports success)")
     v_min, v_max = implied_support(dataset, gamma)
-    lines.append(f"critic support   v_min <= {v_min:.4g}, v_max >= {v_max:.4g} (gamma={gamma}: r / (1 - gamma))")
+    if dataset.episode_terminated.all():  # implied_support's finite horizon: nothing bootstraps past the data
+        basis = f"r (1 - gamma^T) / (1 - gamma), T = {int(dataset.episode_lengths.max())}: every episode terminates"
+    else:
+        basis = "r / (1 - gamma)"
+    lines.append(f"critic support   v_min <= {v_min:.4g}, v_max >= {v_max:.4g} (gamma={gamma}: {basis})")
     card = {key: value for key, value in dataset.metadata.items() if key != "package_versions"}
     if card:
         lines.append("metadata         " + json.dumps(card, default=str))
