@@ -9,6 +9,7 @@ E[Σ_t γ^t r_t], not the undiscounted episode return that an evaluation in the 
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Callable
 from typing import Any, cast
 
@@ -24,6 +25,7 @@ from sb3_crr import losses
 from sb3_crr.buffers import OfflineReplayBuffer
 from sb3_crr.datasets import OfflineDataset, implied_support, load_dataset, observation_statistics
 from sb3_crr.datasets.dataset import ObsArray
+from sb3_crr.datasets.mapped import file_region
 from sb3_crr.encoders import PixelEncoder
 from sb3_crr.offline import channels_first_dataset, channels_first_space, resolve_normalization
 from sb3_crr.policies import DistributionalCritic
@@ -48,11 +50,20 @@ def split_dataset(
     :param validation_fraction: the share of the episodes that go to validation, rounded to whole episodes
     :param by: ``"episode"`` (the only unit: a transition's next observation stays in its own side)
     :param seed: the same seed gives the same split
-    :return: ``(train, validation)``, each with its episodes in their original order
+    :return: ``(train, validation)``, each with its episodes in their original order; in memory, also for a
+        memory-mapped dataset (a warning says so and how to keep the sides in files)
     """
     if by not in SPLIT_BY:
         raise ValueError(f"by: {by!r} is not a unit of splitting; use one of {SPLIT_BY}.")
     dataset = load_dataset(dataset)
+    arrays = list(dataset.observations.values()) if isinstance(dataset.observations, dict) else [dataset.observations]
+    if any(file_region(array) is not None for array in [*arrays, dataset.actions]):
+        warnings.warn(
+            "split_dataset: the dataset is memory-mapped, and its two sides are copies in memory (episodes picked "
+            "at random are not one region of the file). To keep them in files, save each side once "
+            "(side.save(path, compress=False)) and load it with load_dataset(path, mmap=True).",
+            stacklevel=2,
+        )
     n_episodes = dataset.n_episodes
     if not 0.0 < validation_fraction < 1.0:
         raise ValueError(f"validation_fraction: {validation_fraction} must lie strictly between 0 and 1.")

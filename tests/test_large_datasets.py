@@ -145,3 +145,11 @@ def test_the_hdf5_reader_also_reads_an_h5py_file_it_did_not_write(data, tmp_path
             file.create_dataset(name, data=getattr(data, name))
     loaded = load_dataset(tmp_path / "plain.h5", mmap=True)
     assert loaded.source_layout == "episodes" and loaded.n_transitions == data.n_transitions
+
+
+def test_splitting_a_mapped_dataset_warns_that_the_sides_are_in_memory(data, npz):
+    from sb3_crr.ope import split_dataset
+
+    with pytest.warns(UserWarning, match="memory-mapped, and its two sides are copies in memory"):
+        train, validation = split_dataset(load_dataset(npz, mmap=True), 0.25)
+    assert train.n_transitions + validation.n_transitions == data.n_transitions

@@ -231,8 +231,8 @@ def rollout_policy(
             f"{env.action_space}; roll out with noise level 0 only (--noise-levels 0), or collect epsilon-greedily "
             "(python -m sb3_crr collect --algo DQN)."
         )
-    box = isinstance(env.action_space, spaces.Box)
-    low, high = (env.action_space.low, env.action_space.high) if box else (None, None)
+    space = env.action_space
+    bounds = (space.low, space.high) if isinstance(space, spaces.Box) else None  # Discrete: actions as predicted
     rng = np.random.default_rng(seed)
     observations, actions, rewards, terminations, truncations, levels = [], [], [], [], [], []
     success_log = _SuccessLog()
@@ -247,10 +247,11 @@ def rollout_policy(
             ended = False
             while not ended:
                 action, _ = model.predict(obs, deterministic=deterministic)
-                if box:
+                if bounds is not None:
+                    low, high = bounds
                     if level > 0:
                         action = action + rng.normal(0.0, level, size=action.shape) * (high - low) / 2.0
-                    action = np.clip(action, low, high).astype(env.action_space.dtype)
+                    action = np.clip(action, low, high).astype(space.dtype)
                 next_obs, reward, terminated, truncated, info = env.step(action)
                 success_log.record(info)
                 observations.append(obs)

@@ -16,8 +16,9 @@ USAGE = """usage: python -m sb3_crr.zoo COMMAND [rl-zoo flags]
 COMMAND: train, enjoy, record_video, plot_train, plot_from_file, all_plots, push_to_hub, load_from_hub
 
 rl-zoo's scripts with --algo crr, bc, d4pg, abm and bcq registered and dm_control/... ids available. train also takes
---dataset PATH (overrides the YAML's dataset: key); -conf defaults to zoo_hyperparams/<algo>.yml. push_to_hub
-writes a model card that names the dataset and the env (--no-upload: the repo folder only).
+--dataset PATH (overrides the YAML's dataset: key); -conf defaults to zoo_hyperparams/<algo>.yml (the working
+directory's, else this checkout's). push_to_hub writes a model card that names the dataset and the env (--no-upload:
+the repo folder only).
   python -m sb3_crr.zoo train --algo crr --env dm_control/cartpole-swingup-v0 -conf zoo_hyperparams/crr.yml
   python -m sb3_crr.zoo enjoy --algo crr --env dm_control/cartpole-swingup-v0 -f logs --no-render
   python -m sb3_crr.zoo record_video --algo crr --env dm_control/cartpole-swingup-v0 -f logs -n 1000
