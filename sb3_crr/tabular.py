@@ -17,6 +17,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sb3_crr.settings import check_count, check_positive, check_real
+
 FilterFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """A custom improvement rule ``(q, v, mu, policy) -> new policy``, all ``(S, A)`` but ``v`` ``(S,)``."""
 
@@ -181,6 +183,24 @@ class TabularDataset:
     next_states: np.ndarray
     terminals: np.ndarray
 
+    def __post_init__(self) -> None:
+        n = len(np.asarray(self.states))
+        for name in ("states", "actions", "next_states"):
+            values = _field(name, getattr(self, name), n)
+            if values.dtype.kind not in "iu":
+                if not (values.dtype.kind == "f" and np.all(values == np.round(values))):
+                    raise ValueError(f"{name}: indices must be whole numbers, got dtype {values.dtype} with fractions")
+                values = values.astype(np.int64)  # whole numbers stored as floats: the same indices
+            setattr(self, name, values)
+        rewards = _field("rewards", self.rewards, n)
+        if rewards.dtype.kind not in "iuf" or not np.isfinite(rewards).all():
+            raise ValueError("rewards: must be finite numbers (NaN or inf would spread through every value)")
+        self.rewards = rewards.astype(np.float64)
+        terminals = _field("terminals", self.terminals, n)
+        if terminals.dtype != bool and not np.isin(terminals, (0, 1)).all():
+            raise ValueError(f"terminals: must be booleans (or 0/1), got dtype {terminals.dtype}")
+        self.terminals = terminals.astype(bool)
+
     def __len__(self) -> int:
         return len(self.states)
 
@@ -189,6 +209,14 @@ class TabularDataset:
         sources = set(np.unique(self.states).tolist())
         dangling = np.unique(self.next_states[~self.terminals]).tolist()
         return all(s in sources for s in dangling)
+
+
+def _field(name: str, values: np.ndarray, n: int) -> np.ndarray:
+    """:return: ``values`` as an array, if it is 1-d of length ``n``; raises ``ValueError`` naming ``name`` otherwise"""
+    values = np.asarray(values)
+    if values.shape != (n,):
+        raise ValueError(f"{name}: shape {values.shape}; every field is a 1-d array with one entry per transition ({n})")
+    return values
 
 
 @dataclasses.dataclass
@@ -262,8 +290,8 @@ class EmpiricalMDP:
 
 def _per_state_beta(beta: BetaType, n_states: int) -> np.ndarray:
     beta = np.broadcast_to(np.asarray(beta, dtype=np.float64), (n_states,))
-    if np.any(beta <= 0):
-        raise ValueError("beta must be positive")
+    if not np.all((beta > 0) & np.isfinite(beta)):
+        raise ValueError(f"beta must be finite and > 0 (in every state), got {beta.min() if beta.size else beta}")
     return beta[:, None]
 
 
@@ -383,6 +411,8 @@ class TabularCRR:
             raise ValueError(f"filter must be 'exp', 'binary' or a callable, got {filter!r}")
         if kl_epsilon is not None and filter != "exp":
             raise ValueError("kl_epsilon only applies to filter='exp'")
+        if kl_epsilon is not None:
+            check_positive("kl_epsilon", kl_epsilon, hint=" (the KL bound of eq. 6)")
         _per_state_beta(beta, empirical_mdp.mdp.n_states)  # validate
         self.empirical_mdp = empirical_mdp
         self.filter = filter
@@ -430,6 +460,7 @@ class TabularCRR:
         :param n_iterations: the most improvement steps
         :return: self
         """
+        check_count("n_iterations", n_iterations, minimum=0)
         mdp = self.empirical_mdp.mdp
         if not self.policies:
             self.policies = [self.empirical_mdp.mu.copy()]
@@ -592,7 +623,14 @@ def gridworld_mdp(
     :param gamma: discount factor
     :return: the MDP, starting in ``start``
     """
+    check_count("height", height)
+    check_count("width", width)
     goal = (height - 1, width - 1) if goal is None else goal
+    for name, cells in (("start", [start]), ("goal", [goal]), ("pits", list(pits))):
+        outside = [tuple(cell) for cell in cells if not (0 <= cell[0] < height and 0 <= cell[1] < width)]
+        if outside:
+            raise ValueError(f"{name}: cells {outside} lie outside the {height}x{width} grid (rows and columns from 0)")
+    check_real("slip", slip, 0.0, 1.0)
     n_states, n_actions = height * width, len(GRID_MOVES)
     transitions = np.zeros((n_states, n_actions, n_states + 1))
     rewards = np.zeros((n_states, n_actions))
@@ -648,6 +686,9 @@ def sample_dataset(
     """
     if mdp.initial is None:
         raise ValueError("sampling needs an MDP with an initial state distribution")
+    check_count("n_transitions", n_transitions)
+    if max_episode_steps is not None:
+        check_count("max_episode_steps", max_episode_steps, hint=" (or None for no time limit)")
     behaviour = check_policy(behaviour, mdp.n_states, mdp.n_actions)
     n_states = mdp.n_states
     cum_initial, cum_behaviour, cum_next = _cumulative(mdp.initial), _cumulative(behaviour), _cumulative(mdp.transitions)

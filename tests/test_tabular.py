@@ -364,3 +364,31 @@ def test_gridworld_is_a_valid_mdp() -> None:
     policy, q = mdp.optimal()
     assert mdp.expected_return(policy) > mdp.expected_return(np.full((16, 4), 0.25))
     assert 0 < mdp.expected_return(policy) < 1
+
+
+def test_bad_tabular_inputs_are_refused_naming_the_field():
+    ok = dict(states=[0, 1], actions=[1, 0], rewards=[0.5, 1.0], next_states=[1, 0], terminals=[False, True])
+    assert TabularDataset(**{**ok, "states": [0.0, 1.0]}).states.dtype == np.int64  # whole numbers as floats: the same
+    for change, message in (
+        (dict(states=[0.7, 1]), "states: indices must be whole numbers"),
+        (dict(rewards=[np.nan, 1.0]), "rewards: must be finite"),
+        (dict(actions=[1, 0, 1]), r"actions: shape \(3,\); every field is a 1-d array with one entry per transition \(2\)"),
+        (dict(terminals=[0.5, 1]), "terminals: must be booleans"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            TabularDataset(**{**ok, **change})
+    empirical = EmpiricalMDP.from_dataset(TabularDataset(**ok), n_states=2, n_actions=2, gamma=0.9)
+    for beta in (np.inf, np.nan, -1.0):
+        with pytest.raises(ValueError, match="beta must be finite and > 0"):
+            TabularCRR(empirical, beta=beta)
+    with pytest.raises(ValueError, match="kl_epsilon must be a finite number > 0"):
+        TabularCRR(empirical, kl_epsilon=-1.0)
+    with pytest.raises(ValueError, match="n_iterations must be a whole number >= 0"):
+        TabularCRR(empirical).learn(-3)
+    with pytest.raises(ValueError, match=r"goal: cells \[\(7, 7\)\] lie outside the 5x5 grid"):
+        gridworld_mdp(goal=(7, 7))
+    with pytest.raises(ValueError, match="start: cells"):
+        gridworld_mdp(start=(-1, 0))
+    mdp = gridworld_mdp()
+    with pytest.raises(ValueError, match="n_transitions must be a whole number >= 1"):
+        sample_dataset(mdp, np.full((25, 4), 0.25), 0, np.random.default_rng(0))
