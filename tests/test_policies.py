@@ -172,3 +172,19 @@ def test_predict_refuses_nan_or_inf_observations_naming_the_rows(dataset):
     with pytest.raises(ValueError, match="NaN or inf"):
         recurrent.predict(obs, episode_start=np.ones(4, bool), deterministic=True)
     assert model.predict(obs[:2], deterministic=True)[0].shape == (2, 1)
+
+
+def test_frames_smaller_than_natures_cnn_takes_are_refused_naming_pixel_encoder():
+    from sb3_crr.encoders import PixelEncoder
+
+    rng = np.random.default_rng(0)
+    n = 8
+    frames = OfflineDataset(
+        rng.integers(0, 255, (n + 1, 3, 16, 16), dtype=np.uint8), rng.uniform(-1, 1, (n, 1)).astype(np.float32),
+        np.zeros(n, np.float32), np.arange(n) == n - 1, np.zeros(n, bool),
+        observation_space=gym.spaces.Box(0, 255, (3, 16, 16), np.uint8), action_space=gym.spaces.Box(-1, 1, (1,)),
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"frames of \(16, 16\) pixels are smaller than SB3's NatureCNN takes \(36x36"):
+        CRR("CnnPolicy", None, dataset=frames, batch_size=4)
+    encoder = dict(features_extractor_class=PixelEncoder, net_arch=[8])
+    CRR("CnnPolicy", None, dataset=frames, batch_size=4, policy_kwargs=encoder).learn(1)

@@ -13,7 +13,8 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel, BasePolicy
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
@@ -75,6 +76,16 @@ class NormalizedModel(BaseModel):
 
     def features(self, obs: PyTorchObs) -> th.Tensor:
         return self.extract_features(self.normalizer(obs), self.features_extractor)
+
+
+#: The smallest frame side SB3's NatureCNN takes: 8x8 stride 4, then 4x4 stride 2, then 3x3 (36 → 8 → 3 → 1).
+NATURE_CNN_MIN_SIZE = 36
+
+
+def _frame_size(space: spaces.Box) -> tuple[int, int]:
+    """:return: ``(height, width)`` of an image space, channel-first or channel-last"""
+    shape = space.shape
+    return (shape[1], shape[2]) if is_image_space_channels_first(space) else (shape[0], shape[1])
 
 
 class OfflinePolicy(BasePolicy):
@@ -148,6 +159,25 @@ class OfflinePolicy(BasePolicy):
         if mode not in self.acting_modes:
             raise ValueError(f"acting mode must be one of {list(self.acting_modes)} for {type(self).__name__}, got {mode!r}")
         return mode
+
+    def make_features_extractor(self) -> BaseFeaturesExtractor:
+        """SB3's, refusing frames too small for SB3's NatureCNN (``CnnPolicy``'s default) with the fix."""
+        if self.features_extractor_class in (NatureCNN, CombinedExtractor):
+            subspaces = (
+                self.observation_space.spaces
+                if isinstance(self.observation_space, spaces.Dict)
+                else {"": self.observation_space}
+            )
+            for key, space in subspaces.items():
+                if is_image_space(space, check_channels=False) and min(_frame_size(space)) < NATURE_CNN_MIN_SIZE:
+                    where = f"observation[{key!r}]" if key else "observation"
+                    raise ValueError(
+                        f"{where}: frames of {_frame_size(space)} pixels are smaller than SB3's NatureCNN takes "
+                        f"({NATURE_CNN_MIN_SIZE}x{NATURE_CNN_MIN_SIZE}, its three strided convolutions); use "
+                        "policy_kwargs=dict(features_extractor_class=sb3_crr.encoders.PixelEncoder), which takes "
+                        "frames of any size, or larger frames."
+                    )
+        return super().make_features_extractor()
 
     def make_optimizer(self, module: nn.Module, lr_schedule: Schedule) -> th.optim.Optimizer:
         """:return: the optimiser of ``module``'s parameters."""
