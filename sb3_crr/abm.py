@@ -202,7 +202,7 @@ class ABM(OfflineAlgorithm):
 
     def _check_settings(self) -> None:
         super()._check_settings()
-        check_count("n_action_samples", self.n_action_samples)
+        self.n_action_samples = check_count("n_action_samples", self.n_action_samples)
         for name in ("epsilon", "epsilon_mean", "epsilon_std"):
             check_positive(name, getattr(self, name), hint=" (a KL bound)")
         if self.sequence_length is not None:

@@ -122,7 +122,7 @@ class BCQ(OfflineAlgorithm):
     def _check_settings(self) -> None:
         super()._check_settings()
         check_real("lmbda", self.lmbda, 0.0, 1.0)
-        check_count("n_action_samples", self.n_action_samples)
+        self.n_action_samples = check_count("n_action_samples", self.n_action_samples)
         check_real("kl_weight", self.kl_weight, 0.0, high_open=True)
 
     @property

@@ -240,7 +240,7 @@ class CRR(OfflineAlgorithm):
         check_choice("filter", filter, losses.FILTERS)  # before the defaults below read it
         check_choice("advantage", advantage, losses.ADVANTAGES)
         if n_step is not None:  # before the recurrent check below reads it
-            check_count("n_step", n_step, hint=" (or None for the default)")
+            n_step = check_count("n_step", n_step, hint=" (or None for the default)")
         clashes = sorted(set(policy_kwargs or {}) & set(_ALGORITHM_ACTING_KEYWORDS))
         if clashes:
             raise ValueError(
@@ -378,7 +378,7 @@ class CRR(OfflineAlgorithm):
         check_positive("max_weight", self.max_weight, finite=False, hint=" (the exp filter's clip of exp(A/beta))")
         check_positive("cwp_beta", self.cwp_beta)
         for name in ("n_action_samples", "n_target_samples", "k_step", "n_step"):
-            check_count(name, getattr(self, name))
+            setattr(self, name, check_count(name, getattr(self, name)))
         if self.sequence_length is not None:
             sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period)
 

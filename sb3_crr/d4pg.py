@@ -118,7 +118,7 @@ class D4PG(OfflineAlgorithm):
 
     def _check_settings(self) -> None:
         super()._check_settings()
-        check_count("n_step", self.n_step)
+        self.n_step = check_count("n_step", self.n_step)
         if self.dqda_clipping is not None:
             check_positive("dqda_clipping", self.dqda_clipping, hint=" (or None for no clipping)")
 

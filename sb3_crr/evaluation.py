@@ -14,12 +14,12 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from sb3_crr.acting import check_acting_mode
 from sb3_crr.datasets.dataset import SUCCESS_KEYS
 from sb3_crr.envs import env_for_dataset, make_env
-from sb3_crr.offline import channels_first_space
 from sb3_crr.settings import is_count
 
 
@@ -161,11 +161,13 @@ def evaluate(
     :param seed: seed of the policy's own random draws while acting (the noise-on and CWP modes; the env's episodes
         follow from the env's seed): they come from torch's random stream reseeded to ``seed`` inside a fork that
         gives the caller's stream back unchanged, so the same model, env state and seed give the same returns
-        whatever ran before. An env made here (from an id, or the dataset's) is seeded with it too. None: torch's
+        whatever ran before. An env made here (from an id, or the dataset's), or the model's own env when given
+        none, is seeded with it too. None: torch's
         stream as it stands, as SB3's ``predict`` draws, and an env made here unseeded
     """
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be a whole number of episodes >= 1, got {n_episodes!r}")
+    n_episodes = int(n_episodes)
     if env is None:
         env = _default_eval_env(model, seed)
     if isinstance(env, str):
@@ -220,6 +222,8 @@ def _default_eval_env(model: Any, seed: int | None) -> VecEnv | str:
         return make_eval_env(lambda: env, seed=seed)
     given = model.get_env() if hasattr(model, "get_env") else None
     if given is not None:
+        if seed is not None:
+            given.seed(seed)  # its next reset starts from the seed, as an env made here does
         return given
     if getattr(model, "env_id", None) is not None:
         return model.env_id
@@ -228,14 +232,26 @@ def _default_eval_env(model: Any, seed: int | None) -> VecEnv | str:
     )
 
 
-def _space_shapes(space: spaces.Space) -> Any:
-    """What of a space a policy relies on: Box shapes (images channel-first, as SB3 feeds them), Discrete sizes, Dict keys."""
-    space = channels_first_space(space)
-    if isinstance(space, spaces.Dict):
-        return {key: _space_shapes(sub) for key, sub in space.spaces.items()}
-    if isinstance(space, spaces.Discrete):
-        return f"Discrete({int(space.n)})"
-    return tuple(space.shape or ())
+def _fits(got: spaces.Space, expected: spaces.Space) -> bool:
+    """
+    Whether observations or actions of space ``got`` can feed a policy of space ``expected``, as SB3's ``predict``
+    takes them: the same Box shape, or an image's channel-last shape where the policy's is channel-first (any number
+    of channels: stacked frames too); the same Discrete size; the same Dict keys, each fitting. Bounds may differ.
+    """
+    if isinstance(expected, spaces.Dict):
+        return (
+            isinstance(got, spaces.Dict)
+            and set(got.spaces) == set(expected.spaces)
+            and all(_fits(got[key], expected[key]) for key in expected.spaces)
+        )
+    if isinstance(expected, spaces.Discrete):
+        return isinstance(got, spaces.Discrete) and int(got.n) == int(expected.n)
+    if not isinstance(got, spaces.Box) or not isinstance(expected, spaces.Box):
+        return type(got) is type(expected) and got.shape == expected.shape
+    if got.shape == expected.shape:
+        return True
+    transposed = (got.shape[-1], *got.shape[:-1]) if len(got.shape) == 3 else None  # HWC → CHW, as VecTransposeImage
+    return transposed == expected.shape and is_image_space(got, check_channels=False)
 
 
 def check_env_fits(model: Any, env: gym.Env | VecEnv) -> None:
@@ -247,7 +263,7 @@ def check_env_fits(model: Any, env: gym.Env | VecEnv) -> None:
         expected, got = getattr(model, f"{kind}_space", None), getattr(env, f"{kind}_space", None)
         if expected is None or got is None:
             continue
-        if _space_shapes(got) != _space_shapes(expected):
+        if not _fits(got, expected):
             named = getattr(model, "env_id", None)
             raise ValueError(
                 f"env: its {kind} space {got} does not fit the model's {expected}; evaluate in the env the model was "

@@ -78,8 +78,8 @@ def train_many(
     :param reset_num_timesteps: start each model's count from 0 (else continue)
     :return: the models, trained (the same objects)
     """
-    check_count("total_timesteps", total_timesteps, minimum=0, hint=" (the gradient steps each model runs)")
-    check_log_interval(log_interval)
+    total_timesteps = check_count("total_timesteps", total_timesteps, minimum=0, hint=" (the gradient steps each model runs)")
+    log_interval = check_log_interval(log_interval)
     for model in models:
         _check_trainable(model)
     for group in _groups(models):

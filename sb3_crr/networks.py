@@ -160,8 +160,7 @@ class LstmCore(nn.Module):
         lstm_kwargs: dict | None = None,
     ) -> None:
         super().__init__()
-        check_count("lstm_hidden_size", hidden_size)
-        check_count("n_lstm_layers", n_layers)
+        hidden_size, n_layers = check_count("lstm_hidden_size", hidden_size), check_count("n_lstm_layers", n_layers)
         self.pre = pre if pre is not None else nn.Identity()
         lstm_input = pre.output_dim if pre is not None else input_dim
         self.lstm = nn.LSTM(lstm_input, hidden_size, num_layers=n_layers, **(lstm_kwargs or {}))

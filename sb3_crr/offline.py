@@ -246,8 +246,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         Refuse a setting out of its range, naming it (``sb3_crr.settings``): run when the model is built, when it
         is loaded (``load``'s keywords set attributes) and when ``learn`` starts. A subclass adds its own settings.
         """
-        check_count("batch_size", self.batch_size)
-        check_count("target_update_interval", self.target_update_interval, hint=" (gradient steps between target updates)")
+        self.batch_size = check_count("batch_size", self.batch_size)  # 256.0 as 256: whole numbers are taken as ints
+        self.target_update_interval = check_count(
+            "target_update_interval", self.target_update_interval, hint=" (gradient steps between target updates)"
+        )
         check_real("tau", self.tau, 0.0, 1.0, low_open=True)
         check_real("gamma", self.gamma, 0.0, 1.0)
         if not callable(self.learning_rate):  # (0: no learning, as SB3's loaders pass for acting only)
@@ -474,8 +476,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :param reset_num_timesteps: start counting from 0 (else continue: a loaded model resumes where it was saved)
         :param progress_bar: show a tqdm/rich progress bar
         """
-        check_count("total_timesteps", total_timesteps, minimum=0, hint=" (the gradient steps to run)")
-        check_log_interval(log_interval)
+        total_timesteps = check_count("total_timesteps", total_timesteps, minimum=0, hint=" (the gradient steps to run)")
+        log_interval = check_log_interval(log_interval)
         self._check_settings()
         if self.replay_buffer is None:
             raise ValueError(
@@ -820,14 +822,15 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         return model
 
 
-def check_log_interval(log_interval: int | None) -> None:
-    """:raise ValueError: for a ``log_interval`` that is neither None nor a whole number of steps >= 1."""
+def check_log_interval(log_interval: Any) -> int | None:
+    """:return: ``log_interval`` as an int (or None); :raise ValueError: neither None nor a whole number of steps >= 1."""
     if log_interval is None:
-        return
+        return None
     if not is_count(log_interval):
         raise ValueError(
             f"log_interval must be a number of gradient steps >= 1, or None to never dump the logger; got {log_interval!r}"
         )
+    return int(log_interval)
 
 
 BUFFER_OPTIONS = ("relabel", "relabel_ratio")

@@ -193,7 +193,7 @@ def dataset_metrics(model: Any, dataset: Any, batch_size: int = 4096, mode: str 
     :param mode: π acts by this acting mode instead (``predict(obs, mode=mode)``)
     :return: the metrics named in ``METRICS``
     """
-    check_count("batch_size", batch_size)
+    batch_size = check_count("batch_size", batch_size)
     dataset = load_dataset(dataset)
     if hasattr(model, "check_critic_trained"):  # a BC model whose critic skipped its last steps
         model.check_critic_trained("the dataset metrics value the policy with the critic")
@@ -237,8 +237,8 @@ class DatasetMetricsCallback(BaseCallback):
 
     def __init__(self, dataset: Any, eval_freq: int = 1000, batch_size: int = 4096, verbose: int = 0) -> None:
         super().__init__(verbose)
-        check_count("eval_freq", eval_freq, hint=" (calls between two measurements)")
-        check_count("batch_size", batch_size, hint=" (observations per forward pass)")
+        eval_freq = check_count("eval_freq", eval_freq, hint=" (calls between two measurements)")
+        batch_size = check_count("batch_size", batch_size, hint=" (observations per forward pass)")
         self.dataset = load_dataset(dataset)
         self.eval_freq = eval_freq
         self.batch_size = batch_size
@@ -311,9 +311,8 @@ class FQE:
         seed: int | None = 0,
         device: th.device | str = "auto",
     ) -> None:
-        for name, count in (("n_action_samples", n_action_samples), ("batch_size", batch_size)):
-            check_count(name, count)
-        check_count("target_update_interval", target_update_interval)
+        n_action_samples, batch_size = check_count("n_action_samples", n_action_samples), check_count("batch_size", batch_size)
+        target_update_interval = check_count("target_update_interval", target_update_interval)
         if gamma is not None:
             check_real("gamma", gamma, 0.0, 1.0)
         check_real("learning_rate", learning_rate, 0.0, high_open=True)
@@ -401,7 +400,7 @@ class FQE:
         :param n_steps: gradient steps
         :return: self
         """
-        check_count("n_steps", n_steps, minimum=0)
+        n_steps = check_count("n_steps", n_steps, minimum=0)
         critic, target = self.critic, self.critic_target
         critic.set_training_mode(True)
         for _ in range(n_steps):

@@ -13,9 +13,17 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 
+def _whole(value: Any) -> bool:
+    """:return: whether ``value`` is a whole number: an integer, or a real number without a fraction (``1e5``, as
+    SB3's ``learn(1e5)`` takes it), not a bool"""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return False
+    return isinstance(value, numbers.Integral) or float(value).is_integer()
+
+
 def is_count(value: Any) -> bool:
-    """:return: whether ``value`` is a whole number (not a bool) >= 1"""
-    return not isinstance(value, bool) and isinstance(value, numbers.Integral) and int(value) >= 1
+    """:return: whether ``value`` is a whole number >= 1 (see :func:`check_count`)"""
+    return _whole(value) and int(value) >= 1
 
 
 def check_count(name: str, value: Any, minimum: int = 1, hint: str = "") -> int:
@@ -24,9 +32,10 @@ def check_count(name: str, value: Any, minimum: int = 1, hint: str = "") -> int:
     :param value: its value
     :param minimum: the smallest value it takes
     :param hint: appended to the message (what else it takes, e.g. ``" (or None for the default)"``)
-    :return: ``value`` as an int, if it is a whole number (not a bool) >= ``minimum``; raises ``ValueError`` otherwise
+    :return: ``value`` as an int, if it is a whole number >= ``minimum`` (an integer, or a real number without a
+        fraction such as ``1e5``; not a bool); raises ``ValueError`` otherwise
     """
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < minimum:
+    if not _whole(value) or int(value) < minimum:
         raise ValueError(f"{name} must be a whole number >= {minimum}{hint}, got {value!r}")
     return int(value)
 

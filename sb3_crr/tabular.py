@@ -460,7 +460,7 @@ class TabularCRR:
         :param n_iterations: the most improvement steps
         :return: self
         """
-        check_count("n_iterations", n_iterations, minimum=0)
+        n_iterations = check_count("n_iterations", n_iterations, minimum=0)
         mdp = self.empirical_mdp.mdp
         if not self.policies:
             self.policies = [self.empirical_mdp.mu.copy()]
@@ -623,8 +623,7 @@ def gridworld_mdp(
     :param gamma: discount factor
     :return: the MDP, starting in ``start``
     """
-    check_count("height", height)
-    check_count("width", width)
+    height, width = check_count("height", height), check_count("width", width)
     goal = (height - 1, width - 1) if goal is None else goal
     for name, cells in (("start", [start]), ("goal", [goal]), ("pits", list(pits))):
         outside = [tuple(cell) for cell in cells if not (0 <= cell[0] < height and 0 <= cell[1] < width)]
@@ -686,9 +685,9 @@ def sample_dataset(
     """
     if mdp.initial is None:
         raise ValueError("sampling needs an MDP with an initial state distribution")
-    check_count("n_transitions", n_transitions)
+    n_transitions = check_count("n_transitions", n_transitions)
     if max_episode_steps is not None:
-        check_count("max_episode_steps", max_episode_steps, hint=" (or None for no time limit)")
+        max_episode_steps = check_count("max_episode_steps", max_episode_steps, hint=" (or None for no time limit)")
     behaviour = check_policy(behaviour, mdp.n_states, mdp.n_actions)
     n_states = mdp.n_states
     cum_initial, cum_behaviour, cum_next = _cumulative(mdp.initial), _cumulative(behaviour), _cumulative(mdp.transitions)

@@ -7,7 +7,7 @@ import torch as th
 from conftest import TINY, BoxEnv, ContextualBandit, mixed_quality_dataset
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_crr import CRR
+from sb3_crr import CRR, OfflineDataset
 from sb3_crr.evaluation import (
     PROTOCOLS,
     SnapshotEvaluation,
@@ -63,6 +63,41 @@ def test_evaluate_without_an_env_uses_the_models_and_refuses_one_whose_spaces_do
     wide = BoxEnv()
     wide.observation_space = gym.spaces.Box(-10.0, 10.0, (3,), np.float32)  # other bounds, the same shape: it fits
     assert evaluate(model, wide, n_episodes=1).returns.shape == (1,)
+    bandit_model().save(tmp_path / "bandit")
+    bandit = CRR.load(tmp_path / "bandit", env=make_vec_env(ContextualBandit, n_envs=1))
+    first, again = (evaluate(bandit, n_episodes=5, mode="stochastic", seed=3).returns for _ in range(2))
+    np.testing.assert_array_equal(first, again)  # the model's own env is seeded too: the same episodes
+    assert not np.array_equal(first, evaluate(bandit, n_episodes=5, mode="stochastic", seed=4).returns)
+
+
+class StackedFrames(gym.Env):
+    """Four stacked RGB frames, channel-last (84, 84, 12), as VecFrameStack gives them."""
+
+    observation_space = gym.spaces.Box(0, 255, (16, 16, 12), np.uint8)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        self.t += 1
+        return self.observation_space.sample(), 0.0, False, self.t >= 3, {}
+
+
+def test_evaluate_takes_channel_last_stacked_frames_for_a_channel_first_policy():
+    from sb3_crr.encoders import PixelEncoder
+
+    rng, n = np.random.default_rng(0), 6
+    frames = OfflineDataset(
+        rng.integers(0, 255, (n + 1, 12, 16, 16), dtype=np.uint8), rng.uniform(-1, 1, (n, 1)).astype(np.float32),
+        np.zeros(n, np.float32), np.arange(n) == n - 1, np.zeros(n, bool),
+        observation_space=gym.spaces.Box(0, 255, (12, 16, 16), np.uint8), action_space=StackedFrames.action_space,
+    )  # fmt: skip
+    encoder = dict(features_extractor_class=PixelEncoder, net_arch=[8])
+    model = CRR("CnnPolicy", None, dataset=frames, batch_size=4, policy_kwargs=encoder)
+    assert evaluate(model, StackedFrames(), n_episodes=1, mode="deterministic").lengths.tolist() == [3]
 
 
 def bandit_model(seed: int = 0) -> CRR:

@@ -34,7 +34,7 @@ OWN = {
         ("cwp_beta", 0.0, "cwp_beta must be a finite number > 0"),
         ("n_action_samples", 2.5, "n_action_samples must be a whole number >= 1, got 2.5"),
         ("n_target_samples", 0, "n_target_samples must be a whole number >= 1"),
-        ("k_step", 2.0, "k_step must be a whole number >= 1, got 2.0"),
+        ("k_step", 2.5, "k_step must be a whole number >= 1, got 2.5"),
         ("n_step", 1.5, "n_step must be a whole number >= 1 .*got 1.5"),
     ],
     D4PG: [("n_step", 1.5, "n_step must be a whole number >= 1, got 1.5"), ("dqda_clipping", -1.0, "dqda_clipping must be")],
@@ -108,10 +108,19 @@ def test_learn_takes_a_whole_number_of_steps_and_zero_runs_none(env, dataset):
     assert model.learn(0) is model and model.num_timesteps == 0
     assert model.learn(0, reset_num_timesteps=False).num_timesteps == 0
     assert all(th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
-    for bad in (-5, 2.5, np.float32(3)):
+    for bad in (-5, 2.5, float("nan"), True):
         with pytest.raises(ValueError, match="total_timesteps must be a whole number >= 0 .*the gradient steps to run"):
             model.learn(bad)
     assert model.learn(np.int64(3)).num_timesteps == 3
+    assert model.learn(2e0).num_timesteps == 2  # SB3's learn(1e5): a float without a fraction is a whole number
+    assert model.learn(np.float32(3), log_interval=2.0).num_timesteps == 3
+
+
+def test_whole_numbers_given_as_floats_are_taken_as_ints(env, dataset):
+    model = build(CRR, env, dataset, batch_size=16.0, target_update_interval=5.0, n_action_samples=3.0, k_step=2.0)
+    assert [type(value) for value in (model.batch_size, model.target_update_interval, model.k_step)] == [int] * 3
+    assert model.n_action_samples == model.policy.n_action_samples == 3 and isinstance(model.policy.n_action_samples, int)
+    model.learn(6)
 
 
 def test_a_file_whose_policy_kwargs_lack_the_cwp_settings_loads_with_the_policys_defaults(env, dataset, tmp_path):

@@ -171,8 +171,7 @@ class BCQPolicy(OfflinePolicy):
         if not isinstance(action_space, spaces.Box) or not np.isfinite(np.r_[action_space.low, action_space.high]).all():
             raise ValueError(f"BCQ needs a bounded Box action space (its VAE decodes into the bounds), got {action_space}")
         check_real("phi", phi, 0.0, high_open=True)
-        check_count("n_critics", n_critics)
-        check_count("n_acting_samples", n_acting_samples)
+        n_critics, n_acting_samples = check_count("n_critics", n_critics), check_count("n_acting_samples", n_acting_samples)
         super().__init__(
             observation_space,
             action_space,
