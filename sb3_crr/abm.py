@@ -205,8 +205,6 @@ class ABM(OfflineAlgorithm):
         self.n_action_samples = check_count("n_action_samples", self.n_action_samples)
         for name in ("epsilon", "epsilon_mean", "epsilon_std"):
             check_positive(name, getattr(self, name), hint=" (a KL bound)")
-        if self.sequence_length is not None:
-            sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period)
 
     @property
     def actor(self) -> MixtureActor:

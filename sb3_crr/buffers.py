@@ -284,16 +284,19 @@ class OfflineReplayBuffer:
         new_rewards = np.asarray(
             self.relabel(next_achieved.cpu().numpy(), goals[chosen].cpu().numpy(), [{} for _ in range(len(chosen))])
         )
-        if new_rewards.size != len(chosen) or not np.issubdtype(new_rewards.dtype, np.number):
+        name = getattr(self.relabel, "__qualname__", self.relabel)
+        if new_rewards.size != len(chosen):
             raise ValueError(
-                f"relabel: {getattr(self.relabel, '__qualname__', self.relabel)} returned {new_rewards.dtype} of shape "
-                f"{new_rewards.shape} for {len(chosen)} goals; it must return one reward per goal (a batch of "
-                "achieved and desired goals in, a 1-d array of rewards out, as gymnasium-robotics' compute_reward)."
+                f"relabel: {name} returned shape {new_rewards.shape} for {len(chosen)} goals; it must return one reward "
+                "per goal (a batch of achieved and desired goals in, a 1-d array of rewards out, as "
+                "gymnasium-robotics' compute_reward)."
             )
+        if new_rewards.dtype.kind not in "biuf":  # booleans (success as the reward) count as 0 and 1
+            raise ValueError(f"relabel: {name} returned {new_rewards.dtype} rewards; it must return numbers.")
         if not np.isfinite(new_rewards).all():
             raise ValueError(
-                f"relabel: {getattr(self.relabel, '__qualname__', self.relabel)} returned NaN or inf rewards; a "
-                "critic cannot learn from them. Check the function on the dataset's goals."
+                f"relabel: {name} returned NaN or inf rewards; a critic cannot learn from them. Check the function "
+                "on the dataset's goals."
             )
         rewards = samples.rewards.clone()
         rewards[chosen, 0] = th.as_tensor(new_rewards, dtype=rewards.dtype, device=self.device).reshape(-1)

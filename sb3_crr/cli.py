@@ -12,7 +12,7 @@ import argparse
 import functools
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
 import numpy as np
@@ -50,7 +50,7 @@ def _build_model(args: argparse.Namespace) -> Any:
 
     if args.resume:
         model = CRR.load(args.resume, device=args.device)
-        saved = _checkpoint_options(model)
+        saved = {flag: setting(model) for flag, setting in _SAVED_SETTINGS.items()}
         given = [flag for flag, default in args.model_options.items() if getattr(args, _dest(flag)) != default]
         changed = [flag for flag in given if getattr(args, _dest(flag)) != saved[flag]]  # the same value: harmless
         if changed:
@@ -98,26 +98,34 @@ def _build_model(args: argparse.Namespace) -> Any:
     return model
 
 
-def _checkpoint_options(model: Any) -> dict[str, Any]:
-    """:return: for each flag that builds a new model, the value that gives the checkpoint's own setting"""
-    policy_kwargs = model.policy_kwargs
-    aliases = [alias for alias, policy in type(model).policy_aliases.items() if policy is model.policy_class]
-    return {
-        "--policy": aliases[0] if aliases else None,
-        "--filter": model.filter,
-        "--advantage": model.advantage,
-        "--batch-size": model.batch_size,
-        "--learning-rate": model.learning_rate,
-        "--v-min": policy_kwargs.get("v_min"),
-        "--v-max": policy_kwargs.get("v_max"),
-        "--acting-mode": model.acting_mode,
-        "--on-nonfinite": model.on_nonfinite,
-        "--raw-observations": not model.normalize_observations,
-        "--n-step": model.n_step,
-        "--plain-critic": policy_kwargs.get("critic_layer_norm") is False,
-        "--seed": model.seed,
-        "--precision": model.precision,
-    }
+def _policy_alias(model: Any) -> str | None:
+    """:return: the ``--policy`` name of a model's policy (a Discrete model's policy is the alias's Discrete twin)"""
+    from sb3_crr.crr import _DISCRETE_POLICIES
+
+    for alias, policy in type(model).policy_aliases.items():
+        if model.policy_class in (policy, _DISCRETE_POLICIES.get(policy)):
+            return alias
+    return None
+
+
+#: The flags that build a new model, each with the value that gives a saved model's own setting: ``--resume`` takes
+#: a flag only where it equals the checkpoint's (anything else would be lost).
+_SAVED_SETTINGS: dict[str, Callable[[Any], Any]] = {
+    "--policy": _policy_alias,
+    "--filter": lambda model: model.filter,
+    "--advantage": lambda model: model.advantage,
+    "--batch-size": lambda model: model.batch_size,
+    "--learning-rate": lambda model: model.learning_rate,
+    "--v-min": lambda model: model.policy_kwargs.get("v_min"),
+    "--v-max": lambda model: model.policy_kwargs.get("v_max"),
+    "--acting-mode": lambda model: model.acting_mode,
+    "--on-nonfinite": lambda model: model.on_nonfinite,
+    "--raw-observations": lambda model: not model.normalize_observations,
+    "--n-step": lambda model: model.n_step,
+    "--plain-critic": lambda model: model.policy_kwargs.get("critic_layer_norm") is False,
+    "--seed": lambda model: model.seed,
+    "--precision": lambda model: model.precision,
+}
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -372,12 +380,8 @@ def _add_train(commands: Any) -> None:
     )
     _add_threads(train)
     train.add_argument("--progress-bar", action="store_true")
-    # the flags that build a new model: --resume refuses them rather than ignore them
-    model_flags = [
-        "--policy", "--filter", "--advantage", "--batch-size", "--learning-rate", "--v-min", "--v-max", "--acting-mode",
-        "--on-nonfinite", "--raw-observations", "--n-step", "--plain-critic", "--seed", "--precision",
-    ]  # fmt: skip
-    train.set_defaults(run=_train, model_options={flag: train.get_default(_dest(flag)) for flag in model_flags})
+    # the flags that build a new model: --resume refuses them where they would change the checkpoint's settings
+    train.set_defaults(run=_train, model_options={flag: train.get_default(_dest(flag)) for flag in _SAVED_SETTINGS})
 
 
 def _dest(flag: str) -> str:

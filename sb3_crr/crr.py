@@ -327,6 +327,16 @@ class CRR(OfflineAlgorithm):
         return isinstance(self.policy_class, type) and issubclass(self.policy_class, CRRPolicy) and critic_arch != PAPER
 
     def _setup_model(self) -> None:
+        for name in _ALGORITHM_ACTING_KEYWORDS:  # a file saved when n_action_samples was an attribute of its own
+            if name in self.__dict__:
+                saved = self.__dict__.pop(name)  # hidden by the property, which reads policy_kwargs
+                if saved != self.policy_kwargs.get(name):
+                    warnings.warn(
+                        f"{name}: this file trained with {name}={saved!r} and acted with {self.policy_kwargs.get(name)!r}; "
+                        f"both use {saved!r} now (set model.{name} to change it).",
+                        stacklevel=4,
+                    )
+                    self.policy_kwargs[name] = saved
         if isinstance(self.action_space, spaces.Discrete):  # the aliases name both families; Discrete gets its own
             self.policy_class = _DISCRETE_POLICIES.get(self.policy_class, self.policy_class)
             if "critic_layer_norm" in self.policy_kwargs:
@@ -379,8 +389,6 @@ class CRR(OfflineAlgorithm):
         check_positive("cwp_beta", self.cwp_beta)
         for name in ("n_action_samples", "n_target_samples", "k_step", "n_step"):
             setattr(self, name, check_count(name, getattr(self, name)))
-        if self.sequence_length is not None:
-            sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period)
 
     @property
     def actor(self) -> MixtureActor | CategoricalActor:

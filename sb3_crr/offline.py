@@ -55,6 +55,7 @@ from sb3_crr.policies.base import PAPER_SUPPORT
 from sb3_crr.precision import autocast, autocast_dtype, check_precision, fp32_matmul_math, full_precision, matmul_math
 from sb3_crr.resume import capture_rng_states, restore_global_rng_states, restore_sampler_state, sampler_seed
 from sb3_crr.settings import check_count, check_positive, check_real, is_count
+from sb3_crr.steps import sequence_settings
 
 # Gradient steps between two divergence checks when learn() is not given a log interval.
 CHECK_INTERVAL = 1000
@@ -259,14 +260,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         check_positive("reward_scale", self.reward_scale)
         if self.on_nonfinite not in NONFINITE_ACTIONS:
             raise ValueError(f"on_nonfinite must be one of {NONFINITE_ACTIONS}, got {self.on_nonfinite!r}")
-        if getattr(self, "relabelled_with", None) is not None:  # relabelled rewards are one-step rewards
-            for name in ("n_step", "k_step"):
-                if getattr(self, name, 1) != 1:
-                    raise ValueError(
-                        f"{name}={getattr(self, name)}: goal relabelling ({self.relabelled_with}) recomputes one-step "
-                        f"rewards only, so a multi-step return would mix in rewards for other goals; use {name}=1 with "
-                        "relabelling, or relabel=None."
-                    )
+        if getattr(self, "sequence_length", None) is not None:  # a recurrent policy's windows (CRR's, ABM's)
+            given = (getattr(self, name) for name in ("sequence_length", "burn_in", "sequence_period"))
+            for name, value in zip(("sequence_length", "burn_in", "sequence_period"), sequence_settings(True, *given)):
+                setattr(self, name, value)
 
     def _setup_model(self) -> None:
         self._check_settings()
@@ -400,6 +397,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             )
         if getattr(self, "relabelled_ratio", None) is not None and options.get("relabel") is not None:
             options = {"relabel_ratio": self.relabelled_ratio, **options}  # the saved ratio, unless given anew
+        if options.get("relabel") is not None:  # relabelled rewards are one-step rewards
+            for name in ("n_step", "k_step"):
+                if getattr(self, name, 1) != 1:
+                    raise ValueError(
+                        f"{name}={getattr(self, name)}: goal relabelling recomputes one-step rewards only, so a "
+                        f"multi-step return would mix in rewards for other goals; use {name}=1 with relabelling, or "
+                        "relabel=None."
+                    )
         # the model's stream: a new dataset's minibatches go on where the last ones left it
         self.replay_buffer = OfflineReplayBuffer(
             dataset, device=self.device, gamma=self.gamma, generator=self._generator, **check_buffer_options(options)

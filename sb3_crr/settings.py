@@ -6,7 +6,6 @@ and when ``learn`` starts (an attribute may have been set since).
 
 from __future__ import annotations
 
-import inspect
 import math
 import numbers
 from collections.abc import Callable, Sequence
@@ -92,15 +91,7 @@ def policy_setting(name: str, doc: str, check: Callable[[Any], Any]) -> property
     """
 
     def get(algorithm: Any) -> Any:
-        if name in algorithm.policy_kwargs:
-            return algorithm.policy_kwargs[name]
-        # a file saved before the algorithm passed it: the policy's default (read before the policy is built; a
-        # subclass that passes *args and **kwargs on takes its base's)
-        for cls in algorithm.policy_class.__mro__:
-            parameter = inspect.signature(cls.__init__).parameters.get(name)
-            if parameter is not None:
-                return parameter.default
-        raise AttributeError(f"{type(algorithm).__name__}'s policy {algorithm.policy_class.__name__} takes no {name}")
+        return algorithm.policy_kwargs[name]
 
     def set_(algorithm: Any, value: Any) -> None:
         value = check(value)

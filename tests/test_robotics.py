@@ -337,14 +337,16 @@ def test_a_bad_relabelling_function_or_option_is_refused_naming_it():
         build(replay_buffer_kwargs=dict(relabel_ratio=0.5))
     reward = make_env("FetchPush-v4", flatten=False).unwrapped.compute_reward
     for name in ("k_step", "n_step"):
-        with pytest.raises(ValueError, match=f"{name}=2: goal relabelling .* recomputes one-step rewards only"):
+        with pytest.raises(ValueError, match=f"{name}=2: goal relabelling recomputes one-step rewards only"):
             build(replay_buffer_kwargs=dict(relabel=reward), **{name: 2})
     nan = lambda achieved, desired, info: np.full(len(achieved), np.nan)  # noqa: E731
     with pytest.raises(ValueError, match="relabel: .* returned NaN or inf rewards"):
         build(replay_buffer_kwargs=dict(relabel=nan, relabel_ratio=1.0)).learn(1)
     wrong = lambda achieved, desired, info: np.zeros((len(achieved), 2))  # noqa: E731
-    with pytest.raises(ValueError, match=r"returned float64 of shape \(8, 2\) for 8 goals; it must return one reward"):
+    with pytest.raises(ValueError, match=r"returned shape \(8, 2\) for 8 goals; it must return one reward per goal"):
         build(replay_buffer_kwargs=dict(relabel=wrong, relabel_ratio=1.0)).learn(1)
+    success = lambda achieved, desired, info: np.linalg.norm(achieved - desired, axis=-1) < 0.05  # noqa: E731
+    build(replay_buffer_kwargs=dict(relabel=success, relabel_ratio=1.0)).learn(1)  # booleans are rewards 0 and 1
 
 
 def test_crr_relabels_goals_through_replay_buffer_kwargs_and_asks_for_the_function_again_at_load(tmp_path):

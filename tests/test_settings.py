@@ -123,14 +123,15 @@ def test_whole_numbers_given_as_floats_are_taken_as_ints(env, dataset):
     model.learn(6)
 
 
-def test_a_file_whose_policy_kwargs_lack_the_cwp_settings_loads_with_the_policys_defaults(env, dataset, tmp_path):
+def test_a_file_that_trained_with_another_n_action_samples_than_it_acted_with_goes_on_with_the_training_one(
+    env, dataset, tmp_path
+):
     from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 
-    build(CRR, env, dataset, cwp_beta=0.5).save(tmp_path / "model")
+    build(CRR, env, dataset).save(tmp_path / "model")
     data, params, variables = load_from_zip_file(tmp_path / "model.zip")
-    del data["policy_kwargs"]["cwp_beta"]  # as a file saved before CRR passed it to its policy
+    data["n_action_samples"] = 8  # as an older file: the training's own attribute, set apart from the policy's 4
     save_to_zip_file(tmp_path / "old", data=data, params=params, pytorch_variables=variables)
-    old = CRR.load(tmp_path / "old", env=env)
-    assert old.cwp_beta == old.policy.cwp_beta == 1.0
-    old.cwp_beta = 0.25
-    assert old.policy.cwp_beta == 0.25
+    with pytest.warns(UserWarning, match="this file trained with n_action_samples=8 and acted with 4; both use 8 now"):
+        old = CRR.load(tmp_path / "old", env=env)
+    assert old.n_action_samples == old.policy.n_action_samples == 8 and "n_action_samples" not in old.__dict__
