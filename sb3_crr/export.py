@@ -197,8 +197,8 @@ def load_exported(path: str | os.PathLike) -> Any:
         raise FileNotFoundError(
             f"{path}: no such exported policy; pass a file written by export_policy (or the export command)"
         )
-    format = exported_format(path)
-    if format == "onnx":
+    file_format = exported_format(path)
+    if file_format == "onnx":
         import onnxruntime
 
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -216,7 +216,7 @@ def load_exported(path: str | os.PathLike) -> Any:
 
         return _checked(run_batch, declared, path)
     extra: dict[str, Any] = {INPUTS_FILE: ""}
-    if format == "torch.export":
+    if file_format == "torch.export":
         module = th.export.load(str(path), extra_files=extra).module()
     else:
         module = th.jit.load(str(path), _extra_files=extra)
@@ -235,13 +235,15 @@ def load_exported(path: str | os.PathLike) -> Any:
 def exported_format(path: str | os.PathLike) -> str:
     """
     :return: the format of an exported policy, read from the file, whatever its name: ``"onnx"`` (a protobuf, not a
-        zip), ``"torch.export"`` (a zip with an ``archive_format`` record) or ``"torchscript"`` (another zip)
+        zip), ``"torchscript"`` (a zip with TorchScript's ``constants.pkl`` and ``code/``) or ``"torch.export"``
+        (another zip: the PT2 archive, whose layout changed across torch releases)
     """
     if not zipfile.is_zipfile(path):
         return "onnx"
     with zipfile.ZipFile(path) as archive:
         names = archive.namelist()
-    return "torch.export" if any(name.rsplit("/", 1)[-1] == "archive_format" for name in names) else "torchscript"
+    torchscript = any(name.endswith("/constants.pkl") for name in names) and any("/code/" in name for name in names)
+    return "torchscript" if torchscript else "torch.export"
 
 
 def _checked(run_batch: Any, specs: list[tuple[str, tuple[int, ...], str]] | None, path: pathlib.Path) -> Any:

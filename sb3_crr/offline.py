@@ -187,6 +187,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         supported_action_spaces: tuple[type[spaces.Space], ...] = (spaces.Box,),
         _init_setup_model: bool = True,
     ) -> None:
+        # The base settings checked before the dataset is loaded and the env made (either may take long); the same
+        # check runs again on what SB3 stores, and at load and at learn.
+        self.batch_size, self.target_update_interval, self.tau, self.gamma = batch_size, target_update_interval, tau, gamma
+        self.learning_rate, self.max_grad_norm, self.reward_scale = learning_rate, max_grad_norm, reward_scale
+        self.on_nonfinite = on_nonfinite
+        OfflineAlgorithm._check_settings(self)
         self.precision = check_precision(precision)
         self.dataset_source = os.fspath(dataset) if isinstance(dataset, str | os.PathLike) else None
         named_env = env if isinstance(env, str) else None

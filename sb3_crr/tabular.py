@@ -189,7 +189,7 @@ class TabularDataset:
             values = _field(name, getattr(self, name), n)
             if values.dtype.kind not in "iu":
                 if not (values.dtype.kind == "f" and np.all(values == np.round(values))):
-                    raise ValueError(f"{name}: indices must be whole numbers, got dtype {values.dtype} with fractions")
+                    raise ValueError(f"{name}: indices must be whole numbers, got {values.dtype} values that are not")
                 values = values.astype(np.int64)  # whole numbers stored as floats: the same indices
             setattr(self, name, values)
         rewards = _field("rewards", self.rewards, n)

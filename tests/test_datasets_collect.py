@@ -63,6 +63,13 @@ def test_rollouts_of_this_packages_models_name_their_class_and_discrete_ones_ref
     assert dataset.metadata["behaviour_algo"] == "CRR" and dataset.n_transitions >= 30  # not a TD3 that loaded it
     with pytest.raises(ValueError, match=r"Gaussian action noise needs Box actions, CartPole-v1 has Discrete\(2\)"):
         rollout_policy(tmp_path / "m.zip", "CartPole-v1", 30, (0.0, 0.1), progress_bar=False)
+    from conftest import make_dataset
+
+    lstm = dict(net_arch=[16], lstm_hidden_size=8)
+    box = make_dataset(obs_dim=5, action_dim=1)
+    CRR("MlpLstmPolicy", None, dataset=box, batch_size=2, sequence_length=3, policy_kwargs=lstm).save(tmp_path / "r")
+    with pytest.raises(ValueError, match="a recurrent policy acts from its memory of the episode"):
+        rollout_policy(tmp_path / "r.zip", ENV_ID, 30, (0.0,), progress_bar=False, env_kwargs=SHORT)
 
 
 def test_the_collect_command_writes_a_dataset_that_info_describes(tmp_path, capsys):

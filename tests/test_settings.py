@@ -135,3 +135,8 @@ def test_a_file_that_trained_with_another_n_action_samples_than_it_acted_with_go
     with pytest.warns(UserWarning, match="this file trained with n_action_samples=8 and acted with 4; both use 8 now"):
         old = CRR.load(tmp_path / "old", env=env)
     assert old.n_action_samples == old.policy.n_action_samples == 8 and "n_action_samples" not in old.__dict__
+
+
+def test_a_bad_base_setting_is_refused_before_the_dataset_is_loaded(tmp_path):
+    with pytest.raises(ValueError, match="batch_size must be a whole number >= 1, got 0"):  # not "no such file"
+        CRR("MlpPolicy", None, dataset=tmp_path / "missing.npz", batch_size=0)

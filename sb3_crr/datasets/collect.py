@@ -314,7 +314,13 @@ def _load_model(path: str | os.PathLike) -> BaseAlgorithm:
     if not zipfile.is_zipfile(path):
         raise ValueError(f"--policy {path}: not an SB3 model .zip (written by model.save()).")
     if saved_algorithm(path) is not None:  # this package's models name their class (SB3's do not)
-        return load_model(path, device="cpu")
+        model = load_model(path, device="cpu")
+        if getattr(model, "recurrent", False):
+            raise ValueError(
+                f"--policy {path}: a recurrent policy acts from its memory of the episode, which these rollouts do not "
+                "carry; roll out a feed-forward model."
+            )
+        return model
     errors = []
     for algo in candidates:
         try:

@@ -275,8 +275,8 @@ def check_finite_observations(observations: PyTorchObs) -> None:
     items = observations.items() if isinstance(observations, dict) else [("observation", observations)]
     for name, tensor in items:
         if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
-            rows = (~th.isfinite(tensor)).flatten(1).any(dim=1).nonzero().flatten().tolist()
-            where = f"{name}{'' if name == 'observation' else ' (key)'}"
+            rows = (~th.isfinite(tensor)).reshape(len(tensor), -1).any(dim=1).nonzero().flatten().tolist()
+            where = "observation" if not isinstance(observations, dict) else f"observation[{name!r}]"
             raise ValueError(
                 f"{where}: NaN or inf in the observation(s) at batch rows {rows[:5]}; a policy cannot act on them. "
                 "Check the env or its preprocessing (e.g. a wrapper that divides by zero)."
