@@ -82,6 +82,21 @@ _COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no
 _ALGORITHM_ACTING_KEYWORDS = ("acting_mode", "cwp_beta", "n_action_samples")
 
 
+def _check_compile_step(compile_step: Any) -> None:
+    """:raise ValueError: ``compile_step`` is neither a bool nor a ``torch.compile`` mode"""
+    if not isinstance(compile_step, bool) and compile_step not in _COMPILE_MODES:
+        raise ValueError(f"compile_step must be True, False or a torch.compile mode {_COMPILE_MODES}, got {compile_step!r}")
+
+
+def _check_recurrent_n_step(n_step: int) -> None:
+    """:raise ValueError: an n-step TD target other than one step for a recurrent policy"""
+    if n_step != 1:
+        raise ValueError(
+            f"n_step={n_step}: the n-step TD target is built for transitions; a recurrent policy trains with "
+            "one-step TD inside its windows (drop n_step, or use a feed-forward policy)"
+        )
+
+
 class StepNoise(NamedTuple):
     """The policy draws of one train step, drawn before its forward pass from the model's own stream."""
 
@@ -249,16 +264,10 @@ class CRR(OfflineAlgorithm):
             )
         if acting_mode is not None:
             check_acting_mode(acting_mode)
-        if not isinstance(compile_step, bool) and compile_step not in _COMPILE_MODES:
-            raise ValueError(
-                f"compile_step must be True, False or a torch.compile mode {_COMPILE_MODES}, got {compile_step!r}"
-            )
+        _check_compile_step(compile_step)
         recurrent = is_recurrent(policy, self.policy_aliases)
-        if recurrent and n_step not in (None, 1):
-            raise ValueError(
-                f"n_step={n_step}: the n-step TD target is built for transitions; a recurrent policy trains with "
-                "one-step TD inside its windows (drop n_step, or use a feed-forward policy)"
-            )
+        if recurrent and n_step is not None:
+            _check_recurrent_n_step(n_step)
         sequence = sequence_settings(recurrent, sequence_length, burn_in, sequence_period, compile_step)
         if batch_size is None:
             batch_size = SEQUENCE_BATCH_SIZE if recurrent else TRANSITION_BATCH_SIZE  # A.4.2
@@ -389,6 +398,11 @@ class CRR(OfflineAlgorithm):
         check_positive("cwp_beta", self.cwp_beta)
         for name in ("n_action_samples", "n_target_samples", "k_step", "n_step"):
             setattr(self, name, check_count(name, getattr(self, name)))
+        compile_step = getattr(self, "compile_step", False)  # (a file saved before the keyword existed has none)
+        _check_compile_step(compile_step)
+        if getattr(self, "sequence_length", None) is not None:  # recurrent
+            _check_recurrent_n_step(self.n_step)
+            sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period, compile_step)
 
     @property
     def actor(self) -> MixtureActor | CategoricalActor:

@@ -140,3 +140,17 @@ def test_a_file_that_trained_with_another_n_action_samples_than_it_acted_with_go
 def test_a_bad_base_setting_is_refused_before_the_dataset_is_loaded(tmp_path):
     with pytest.raises(ValueError, match="batch_size must be a whole number >= 1, got 0"):  # not "no such file"
         CRR("MlpPolicy", None, dataset=tmp_path / "missing.npz", batch_size=0)
+
+
+def test_recurrent_and_compile_settings_changed_on_a_built_model_are_refused_at_learn(env, dataset):
+    recurrent = CRR("MlpLstmPolicy", env, dataset=dataset, batch_size=4, sequence_length=5, policy_kwargs=TINY)
+    recurrent.n_step = 3
+    with pytest.raises(ValueError, match="n_step=3: the n-step TD target is built for transitions"):
+        recurrent.learn(1)
+    recurrent.n_step, recurrent.compile_step = 1, True
+    with pytest.raises(ValueError, match="compile_step is not supported with recurrent policies"):
+        recurrent.learn(1)
+    model = build(CRR, env, dataset)
+    model.compile_step = "fastest"
+    with pytest.raises(ValueError, match="compile_step must be True, False or a torch.compile mode"):
+        model.learn(1)
