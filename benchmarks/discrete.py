@@ -13,7 +13,7 @@ Each run is a preset of ``sb3_crr.presets`` trained for ``--steps`` gradient ste
 steps is evaluated on ``--episodes`` episodes, and a seed scores its best snapshot (appendix A.2). ``crr_binary_max``
 is one model per seed, evaluated with CWP (its column) and without (``crr_binary_max_nocwp``).
 Rows are appended to ``results/discrete.csv`` as they finish (a rerun skips them); the table goes to
-``results/discrete.md``.
+``results/discrete.md``. ``--out DIR`` writes elsewhere; a budget other than the rows' is refused rather than mixed in.
 
     python -m benchmarks.discrete --threads 1
 """
@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch as th
 
+from benchmarks.report import check_budget
 from benchmarks.stats import compare, format_mean_se
 from sb3_crr import CRR
 from sb3_crr.datasets import load_dataset
@@ -136,9 +137,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5, help="evaluation episodes per snapshot")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of discrete.csv and discrete.md")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    csv_path = RESULTS / "discrete.csv"
+    args.out.mkdir(parents=True, exist_ok=True)
+    csv_path = args.out / "discrete.csv"
+    budget = dict(steps=args.steps, episodes=args.episodes)
+    check_budget(args.out / "discrete_budget.json", budget, csv_path, dict(steps=3000, episodes=5))  # (committed rows)
     rows = read_rows(csv_path)
     done = {(row["column"], int(row["seed"])) for row in rows}
     for seed in args.seeds:
@@ -169,7 +174,8 @@ Written by `{command}` (see `benchmarks/discrete.py` for the dataset's command a
   {returns.min():.0f} / {returns.mean():.1f} / {returns.max():.0f} (CartPole-v1's maximum is 500)
 - every column: {args.steps} gradient steps, batch 256, Adam 3e-4, networks 256-256, a categorical critic of 21
   atoms on [0, 100]; a snapshot every {args.steps // 5} steps evaluated on {args.episodes} episodes
-- mean ± standard error over seeds {args.seeds} of each seed's best-snapshot return (A.2) and of its final one
+- mean ± standard error over seeds {sorted({int(row["seed"]) for row in rows})} of each seed's best-snapshot return
+  (A.2) and of its final one
 
 {table(rows)}
 
@@ -186,7 +192,7 @@ filter, advantage against the best other action, acting by CWP: softmax(Q/β) ov
 `crr_binary_max_nocwp` (the same models, acting by π's mode) and `crr_exp` (exp filter, β = 1, advantage against
 the exact expectation Σ π(a'|s) Q(s, a'), acting by CWP).
 """
-    (RESULTS / "discrete.md").write_text(text)
+    (args.out / "discrete.md").write_text(text)
     print(text)
 
 

@@ -4,7 +4,8 @@ the training episodes of a split; FQE and the dataset metrics judge them on the 
 the env give each policy's true discounted return (γ = 0.99, the quantity FQE estimates) and its undiscounted one.
 
 ``python -m benchmarks.ope_check --steps 5000 --fqe-steps 10000 --seeds 0 1 2`` (writes benchmarks/results/ope_check.md;
-one CSV row per run in ope_check.csv, read back on a rerun so that finished runs are skipped)
+one CSV row per run in ope_check.csv, read back on a rerun so that finished runs are skipped; ``--out DIR`` writes
+elsewhere, and a budget other than the rows' is refused rather than mixed in)
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import time
 import numpy as np
 import torch as th
 
-from benchmarks.report import write_generated
+from benchmarks.report import check_budget, write_generated
 from benchmarks.stats import format_mean_se
 from sb3_crr import CRR
 from sb3_crr.cli import CARTPOLE
@@ -31,6 +32,10 @@ AGENTS = {"crr_binary_max": dict(filter="binary", advantage="max"), "bc": dict(f
 COLUMNS = ["agent", "seed", "fqe", "true_discounted", "true_return", *METRICS, "seconds"]
 
 MAIN = preset("main")  # the main command's recipe: its batch and learning rate
+#: The flags that set a row's budget, recorded beside the rows: a rerun with others would mix budgets in one table.
+BUDGET = ("steps", "fqe_steps", "episodes", "validation_fraction")
+BUDGET_FILE = "ope_check_budget.json"
+COMMITTED_BUDGET = dict(steps=5000, fqe_steps=10_000, episodes=10, validation_fraction=0.2)  # rows before the record
 
 
 def discounted_returns(model: CRR, seed: int, episodes: int, gamma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -61,14 +66,15 @@ def run(agent: str, seed: int, args: argparse.Namespace) -> dict[str, float]:
         learning_rate=MAIN["learning_rate"],
         seed=seed,
         policy_kwargs=dict(net_arch=[256, 256], critic_layer_norm=False),  # as the committed results were made
-        # as the committed results were made: raw observations, one-step TD and noise-off acting (π is
-        # predict(deterministic=True))
+        # as the committed results were made: raw observations, one-step TD, and a critic trained beside BC's policy
+        # (BC trains one only for an acting mode that uses it: CWP's while training); π is noise-off acting
         normalize_observations=False,
         n_step=1,
-        acting_mode="deterministic",
+        acting_mode="cwp",
         **AGENTS[agent],
     )
     model.learn(args.steps)
+    model.acting_mode = "deterministic"  # π: predict(deterministic=True), for the metrics, FQE and the rollouts
     metrics = dataset_metrics(model, validation)
     fqe = FQE(model, validation, seed=seed).fit(args.fqe_steps).initial_state_value()
     discounted, undiscounted = discounted_returns(model, seed + 1000, args.episodes, model.gamma)
@@ -123,10 +129,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--validation-fraction", type=float, default=0.2)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="folder of ope_check.csv and .md")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    path = RESULTS / "ope_check.csv"
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "ope_check.csv"
     rows = list(csv.DictReader(path.open())) if path.exists() else []
+    check_budget(args.out / BUDGET_FILE, {key: getattr(args, key) for key in BUDGET}, path, COMMITTED_BUDGET)
     for seed in args.seeds:
         for agent in AGENTS:
             if any(row["agent"] == agent and int(row["seed"]) == seed for row in rows):
@@ -138,7 +147,7 @@ def main() -> None:
                 writer.writeheader()
                 writer.writerows(rows)
             print({key: row[key] for key in ("agent", "seed", "fqe", "true_discounted", "true_return", "seconds")}, flush=True)
-    write_generated(RESULTS / "ope_check.md", report(rows, args))  # the hand-written reading is kept
+    write_generated(args.out / "ope_check.md", report(rows, args))  # the hand-written reading is kept
 
 
 if __name__ == "__main__":

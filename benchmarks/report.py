@@ -9,9 +9,9 @@ and the paper's qualitative findings checked on the numbers.
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
-import sys
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
@@ -63,6 +63,25 @@ def write_generated(path: pathlib.Path, text: str) -> None:
         at = old.find("\n" + HAND_WRITTEN)
         kept = old[at + 1 :] if at >= 0 else (old if old.startswith(HAND_WRITTEN) else "")
     path.write_text(text.rstrip("\n") + "\n\n" + kept if kept else text)
+
+
+def check_budget(record: pathlib.Path, budget: dict[str, Any], rows: pathlib.Path, defaults: dict[str, Any]) -> None:
+    """
+    Record the budget of the rows in ``rows``, or refuse a run of another one: rows of two budgets would be read as
+    one table.
+
+    :param record: the JSON file beside the rows that holds their budget (written by the first run)
+    :param budget: this run's flags that set a row's budget
+    :param rows: the rows' CSV
+    :param defaults: the budget of rows written before their budget was recorded (``rows`` there, ``record`` not)
+    :raise SystemExit: the rows were made with another budget (one line, naming both and the fix)
+    """
+    recorded = json.loads(record.read_text()) if record.exists() else (defaults if rows.exists() else None)
+    if recorded is not None and recorded != budget:
+        changed = [key for key in budget if recorded.get(key) != budget[key]]
+        differ = ", ".join(f"{key} {recorded.get(key)} (this run: {budget[key]})" for key in changed)
+        raise SystemExit(f"{rows}: its rows were made with {differ}; pass --out to another folder for this budget.")
+    record.write_text(json.dumps(budget, indent=1) + "\n")
 
 
 def _ordered(names: Sequence[str], order: Sequence[str]) -> list[str]:
@@ -391,4 +410,14 @@ def _times_section(rows: Sequence[dict[str, Any]]) -> list[str]:
 
 
 if __name__ == "__main__":
-    print(write_report(pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "benchmarks/results/paper_tables")))
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        description="Rewrite a paper-tables folder's table.md and plots from its results.csv (the hand-written "
+        "reading is kept)."
+    )
+    parser.add_argument("out", nargs="?", type=pathlib.Path, default=pathlib.Path("benchmarks/results/paper_tables"))
+    folder = parser.parse_args().out
+    if not (folder / "results.csv").is_file():
+        parser.error(f"{folder}: no results.csv there (the rows of a paper_tables run)")
+    print(write_report(folder))
