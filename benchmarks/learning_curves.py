@@ -391,18 +391,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     if args.command == "run":
-        if args.steps % args.snapshot_interval:
-            raise SystemExit("--steps must be a multiple of --snapshot-interval")
         protocol = paper_tables.Protocol(
             args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, tuple(args.scored_at), args.save_models
         )
         tasks = [paper_tables.parse_task(task) for task in args.tasks]
         runs = make_runs(args.agents, tasks, args.seeds, protocol, args.modes)
         outcomes = paper_tables.run_grid(runs, args.out / "results.csv", args.backend, num_cpus=args.num_cpus)
-        if any(outcome["error"] for outcome in outcomes):
-            return 1
-    print(write_report(args.out))
-    return 0
+        status = paper_tables.report_rows(args.out, lambda: print(write_report(args.out)))
+        return max(status, 1 if any(outcome["error"] for outcome in outcomes) else 0)
+    return paper_tables.report_rows(args.out, lambda: print(write_report(args.out)))
 
 
 if __name__ == "__main__":

@@ -99,6 +99,26 @@ class Protocol:
     snapshot_steps: tuple[int, ...] = ()  # evaluate only at these steps (all snapshots when empty)
     save_dir: str = ""  # save each sb3_crr run's final model here (to act it in other ways later), when given
 
+    def __post_init__(self) -> None:
+        """One line naming the flag for a budget that would train without scoring anything (or crash later)."""
+        for flag, value in (("--steps", self.total_steps), ("--snapshot-interval", self.snapshot_interval)):
+            if value < 1:
+                raise SystemExit(f"{flag} {value}: must be >= 1")
+        if self.n_episodes < 1 or self.n_eval_envs < 1 or self.batch_size < 1:
+            raise SystemExit("--n-episodes, --n-eval-envs and the batch size must be >= 1")
+        if self.total_steps % self.snapshot_interval:
+            raise SystemExit(
+                f"--steps {self.total_steps} must be a multiple of the snapshot interval {self.snapshot_interval}"
+            )
+        off = [step for step in self.snapshot_steps if step < 1 or step % self.snapshot_interval]
+        if off:
+            raise SystemExit(f"--scored-at {off}: each must be a snapshot, a multiple of {self.snapshot_interval}")
+        if self.snapshot_steps and min(self.snapshot_steps) > self.total_steps:
+            raise SystemExit(
+                f"--scored-at {list(self.snapshot_steps)}: none is reached in --steps {self.total_steps}; this run "
+                "would score nothing (pass --scored-at within --steps, or more --steps)"
+            )
+
 
 def protocol_from_args(args: argparse.Namespace) -> Protocol:
     """
@@ -667,8 +687,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "run":
         protocol = protocol_from_args(args)
-        if protocol.total_steps % protocol.snapshot_interval:
-            raise SystemExit("--steps must be a multiple of --snapshot-interval")
         grid = make_grid(args.presets, [parse_task(task) for task in args.tasks], args.seeds, protocol)
         outcomes = run_grid(grid, args.out / "results.csv", args.backend, args.address, args.num_cpus, retries=args.retries)
         failed = [outcome["label"] for outcome in outcomes if outcome["error"] is not None]
@@ -676,9 +694,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{len(failed)} runs failed: {failed}")
         if args.no_report:
             return 1 if failed else 0
+        return max(report_rows(args.out, lambda: _write_report(args.out)), 1 if failed else 0)
+    return report_rows(args.out, lambda: _write_report(args.out))
+
+
+def _write_report(out: pathlib.Path) -> None:
     from benchmarks import report
 
-    report.write_report(args.out)
+    report.write_report(out)
+
+
+def report_rows(out: pathlib.Path, write: Callable[[], Any]) -> int:
+    """
+    Write the report of the rows in ``out`` (``write``), or say that there are none yet.
+
+    :return: the exit status: 0, or 1 when ``out`` holds no ``results.csv``
+    """
+    if not (out / "results.csv").is_file():
+        print(f"{out}: no results.csv yet (no run finished, or every run was skipped): nothing to report")
+        return 1
+    write()
     return 0
 
 

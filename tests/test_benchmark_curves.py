@@ -189,3 +189,14 @@ def test_d3rlpy_standardized_crr_scales_observations_by_the_dataset(pendulum_dat
     scaler = algo.observation_scaler  # fitted on the dataset's observations (d3rlpy's own selection of them)
     assert np.allclose(scaler.mean, dataset.observations.mean(axis=0), atol=0.02)
     assert np.allclose(scaler.std, dataset.observations.std(axis=0), atol=0.02)
+
+
+def test_a_budget_that_would_score_nothing_is_refused_in_one_line(tmp_path):
+    argv = ["run", "--tasks", "cartpole-swingup", "--agents", "crr_binary_max", "--steps", "200", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"--scored-at \[5000, 10000, 20000, 50000\]: none is reached in --steps 200"):
+        learning_curves.main([*argv, "--snapshot-interval", "100"])
+    with pytest.raises(SystemExit, match="--scored-at \\[150\\]: each must be a snapshot, a multiple of 100"):
+        learning_curves.main([*argv, "--snapshot-interval", "100", "--scored-at", "150"])
+    with pytest.raises(SystemExit, match="--snapshot-interval 0: must be >= 1"):
+        learning_curves.main([*argv, "--snapshot-interval", "0"])
+    assert learning_curves.main(["report", "--out", str(tmp_path)]) == 1  # no rows yet: said, not a traceback
