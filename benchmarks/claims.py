@@ -12,7 +12,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from benchmarks.stats import compare, seed_scores, summary
+from benchmarks.stats import NO_SE, compare, seed_scores, summary
 
 # Stands for the CRR column with the best mean score on the task (of the candidates the caller names).
 BEST_CRR = "<best CRR>"
@@ -141,6 +141,8 @@ def check_claims(
 
 def claim_verdict(expected: str, diff: float, verdict: str) -> str:
     """``confirmed`` (maybe within noise) or ``not confirmed`` (why) for a claim ``expected`` and a comparison's verdict."""
+    if verdict == NO_SE:
+        return "not judged (one seed: no standard error)"
     ok = {"better": verdict == "better", "no worse": verdict != "worse", "worse": verdict == "worse"}[expected]
     if ok:
         return "confirmed" + (" (within noise)" if verdict == "within noise" else "")

@@ -59,8 +59,14 @@ def compare(a: Sequence[float], b: Sequence[float], paired: bool = False) -> tup
     return diff, se, verdict(diff, se)
 
 
+#: The verdict of a comparison without a standard error (a side of one seed): nothing can be said of it.
+NO_SE = "no SE: one seed"
+
+
 def verdict(diff: float, se: float) -> str:
-    """``"better"`` / ``"worse"`` when ``diff`` is beyond 2 SE of zero, else ``"within noise"`` (a NaN SE too)."""
+    """``"better"`` / ``"worse"`` when ``diff`` is beyond 2 SE of zero, ``NO_SE`` for a NaN SE, else ``"within noise"``."""
+    if np.isnan(se):
+        return NO_SE
     if diff > N_STANDARD_ERRORS * se:
         return "better"
     return "worse" if diff < -N_STANDARD_ERRORS * se else "within noise"

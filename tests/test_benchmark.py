@@ -335,7 +335,10 @@ def test_compare_pairs_seeds_and_calls_a_difference_real_beyond_two_standard_err
     # one seed has no spread to measure: no standard error, so no verdict, paired or not, against one or many
     for a, b, paired in (([10.0], [5.0], False), ([10.0], [5.0], True), ([10.0], [5.0, 6.0, 7.0], False)):
         diff, se, verdict = stats.compare(a, b, paired=paired)
-        assert np.isnan(se) and verdict == "within noise", (a, b, paired)
+        assert np.isnan(se) and verdict == stats.NO_SE, (a, b, paired)
+    from benchmarks.claims import claim_verdict
+
+    assert claim_verdict("no worse", -98.0, stats.NO_SE) == "not judged (one seed: no standard error)"  # not confirmed
 
 
 def test_the_learning_curve_report_gives_no_ratio_over_a_return_of_zero_or_below() -> None:
