@@ -41,15 +41,23 @@ COLUMNS = ["run", "task", "seed", "mode", "cwp_beta", "mean_return", "std_return
 _SELECTIVITY_MEASURES = ("max_probability", "entropy", "uniform_entropy", "q_spread", "q_mean")
 SELECTIVITY_COLUMNS = ["run", "task", "seed", "cwp_beta", *_SELECTIVITY_MEASURES]
 SELECTIVITY_STATES = 2000  # dataset states per task at which selectivity is measured
-_NAME = re.compile(r"^(?P<run>.+)-(?P<task>[^-]+-[^-]+)-seed(?P<seed>\d+)\.zip$")
+_NAME = re.compile(r"^(?P<head>.+)-seed(?P<seed>\d+)\.zip$")
 
 
 def parse_model_name(path: pathlib.Path) -> tuple[str, str, int]:
-    """:return: ``(run, task, seed)`` of a model saved as ``<run>-<task>-seed<seed>.zip`` (task names hold one dash)"""
+    """
+    :return: ``(run, task, seed)`` of a model saved as ``<run>-<task>-seed<seed>.zip`` (as the benchmarks'
+        ``--save-models`` name them), the task one of ``paper_tables.TASKS`` (whose names may hold dashes)
+    """
     match = _NAME.match(path.name)
-    if match is None:
-        raise ValueError(f"{path.name}: expected <run>-<task>-seed<seed>.zip, as the benchmarks' --save-models name them")
-    return match["run"], match["task"], int(match["seed"])
+    tasks = sorted(paper_tables.TASKS, key=len, reverse=True)  # the longest first: rodent-run-gaps before run-gaps
+    task = next((task for task in tasks if match and match["head"].endswith(f"-{task}")), None) if match else None
+    if match is None or task is None:
+        raise ValueError(
+            f"{path.name}: expected <run>-<task>-seed<seed>.zip with a task of {sorted(paper_tables.TASKS)}, as the "
+            "benchmarks' --save-models name them"
+        )
+    return match["head"][: -len(task) - 1], task, int(match["seed"])
 
 
 def rules(betas: Sequence[float], modes: Sequence[str] = tuple(ACTING_MODES)) -> list[tuple[str, float]]:
@@ -237,6 +245,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sel.add_argument("--betas", nargs="+", type=float, default=[1.0, 0.3, 0.1, 0.01])
     sel.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
+    if args.command in ("run", "selectivity") and not any(args.models.glob("*.zip")):
+        parser.error(f"--models {args.models}: no saved models (*.zip) there; --save-models of a grid script writes them")
     if args.command == "selectivity":
         rows = selectivity_of_models(sorted(args.models.glob("*.zip")), args.betas)
         args.out.mkdir(parents=True, exist_ok=True)

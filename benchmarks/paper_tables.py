@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import importlib.util
 import json
 import os
 import pathlib
@@ -530,7 +531,18 @@ def _pending(runs: Sequence[RunSpec], csv_path: pathlib.Path, log: Any) -> list[
                 )
     skipped = [spec for spec in todo if not _dataset_available(spec.dataset)]
     for spec in skipped:
-        log(f"skip {spec.label}: dataset {spec.dataset} is not there yet")
+        log(
+            f"skip {spec.label}: dataset {spec.dataset} is not there yet (benchmarks/data/README.md gives the command "
+            "that makes it)"
+        )
+    if importlib.util.find_spec("d3rlpy") is None:
+        without = [spec for spec in todo if spec.run in d3rlpy_baselines.D3RLPY_ALGOS and spec not in skipped]
+        if without:
+            log(
+                f"skip {len(without)} d3rlpy runs ({', '.join(sorted({spec.run for spec in without}))}): d3rlpy is not "
+                "installed (pip install -e '.[benchmark]', in an environment of its own: it pins an older gymnasium)"
+            )
+        skipped += without
     todo = [spec for spec in todo if spec not in skipped]
     log(f"{len(runs)} runs in the grid, {len(runs) - len(todo) - len(skipped)} already in {csv_path}, {len(todo)} to run")
     return todo

@@ -15,6 +15,15 @@ def test_saved_model_names_give_run_task_and_seed() -> None:
     assert acting.parse_model_name(name) == ("crr_binary_max", "walker-walk", 3)
     with pytest.raises(ValueError, match="seed<seed>.zip"):
         acting.parse_model_name(pathlib.Path("walker-walk.zip"))
+    assert acting.parse_model_name(pathlib.Path("crr_binary_max-rodent-run-gaps-seed0.zip"))[:2] == (
+        "crr_binary_max",
+        "rodent-run-gaps",
+    )  # task names may hold more dashes
+
+
+def test_a_models_folder_without_models_is_a_one_line_error(tmp_path) -> None:
+    with pytest.raises(SystemExit):
+        acting.main(["run", "--models", str(tmp_path), "--out", str(tmp_path / "out")])
 
 
 def test_cwp_chooses_uniformly_at_a_high_temperature_and_greedily_at_a_low_one(env, dataset) -> None:
