@@ -282,8 +282,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol = paper_tables.Protocol(
             args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, scored_at, args.save_models
         )
-        tasks = [paper_tables.parse_task(task) for task in args.tasks]
-        runs = make_runs(args.factors, tasks, args.seeds, protocol, args.modes)
+        tasks = paper_tables.named_grid(lambda: [paper_tables.parse_task(task) for task in args.tasks])
+        runs = paper_tables.named_grid(lambda: make_runs(args.factors, tasks, args.seeds, protocol, args.modes))
         outcomes = paper_tables.run_grid(runs, args.out / "results.csv", args.backend, num_cpus=args.num_cpus)
         status = paper_tables.report_rows(args.out, lambda: print(write_report(args.out)))
         return max(status, 1 if any(outcome["error"] for outcome in outcomes) else 0)

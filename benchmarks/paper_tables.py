@@ -220,6 +220,14 @@ def parse_task(spec: str) -> tuple[str, str, str]:
     return (spec, *TASKS[spec])
 
 
+def named_grid(build: Callable[[], list[RunSpec]]) -> list[RunSpec]:
+    """:return: the grid ``build`` makes; an unknown task, preset, factor, agent or mode is one line (SystemExit)"""
+    try:
+        return build()
+    except KeyError as error:  # the lookups of names raise KeyError with the known names in the message
+        raise SystemExit(str(error.args[0]) if error.args else repr(error)) from None
+
+
 def make_grid(
     presets: Sequence[str], tasks: Sequence[tuple[str, str, str]], seeds: Sequence[int], protocol: Protocol
 ) -> list[RunSpec]:
@@ -699,7 +707,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "run":
         protocol = protocol_from_args(args)
-        grid = make_grid(args.presets, [parse_task(task) for task in args.tasks], args.seeds, protocol)
+        grid = named_grid(lambda: make_grid(args.presets, [parse_task(task) for task in args.tasks], args.seeds, protocol))
         outcomes = run_grid(grid, args.out / "results.csv", args.backend, args.address, args.num_cpus, retries=args.retries)
         failed = [outcome["label"] for outcome in outcomes if outcome["error"] is not None]
         if failed:
