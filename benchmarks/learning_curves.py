@@ -57,6 +57,11 @@ AGENTS: dict[str, tuple[str, dict[str, Any], tuple[str, ...]]] = {
 }
 
 
+def step_label(step: int) -> str:
+    """A budget's label: ``5k`` for 5000 steps, ``0.2k`` for 200 (a snapshot of a short run)."""
+    return f"{step / 1000:g}k"
+
+
 def agent_kwargs(name: str) -> dict[str, Any]:
     """:return: the run keywords of agent ``name`` at the benchmark's learning rate (CRR's: its preset's filter)."""
     library, kwargs, _ = AGENTS[name]
@@ -159,7 +164,7 @@ def task_table(table: Curves, task: str, steps: Sequence[int]) -> list[str]:
     lines = [
         f"### {task}",
         "",
-        "| agent | acting | seeds | " + " | ".join(f"{step // 1000}k" for step in steps) + " |",
+        "| agent | acting | seeds | " + " | ".join(step_label(step) for step in steps) + " |",
         "|---|---|---|" + "---|" * len(steps),
     ]
     for agent in report._ordered({a for t, a, _ in table if t == task}, list(AGENTS)):
@@ -184,7 +189,7 @@ def ratio_table(
     """Markdown lines: our agent's mean return over ``theirs`` (d3rlpy CRR's ``predict``) per task and budget, and
     their mean."""
     lines = [
-        "| task | " + " | ".join(f"{step // 1000}k" for step in steps) + " |",
+        "| task | " + " | ".join(step_label(step) for step in steps) + " |",
         "|---|" + "---|" * len(steps),
     ]
     ratios: dict[int, list[float]] = defaultdict(list)
@@ -351,7 +356,7 @@ def write_report(out: pathlib.Path) -> str:
     ]
     for step in steps:
         lines += [
-            f"## Differences at {step // 1000}k steps (± SE, paired by seed between one agent's acting modes, "
+            f"## Differences at {step_label(step)} steps (± SE, paired by seed between one agent's acting modes, "
             "unpaired between agents; 'better'/'worse' beyond 2 SE)",
             "",
             *difference_table(table, tasks, step, pairs),
@@ -359,7 +364,7 @@ def write_report(out: pathlib.Path) -> str:
         ]
     for step in steps:
         lines += [
-            f"## CRR binary max in every acting mode at {step // 1000}k steps, paired by seed against `cwp` (the "
+            f"## CRR binary max in every acting mode at {step_label(step)} steps, paired by seed against `cwp` (the "
             "paper's rule)",
             "",
             *acting_table(table, tasks, step, "crr_binary_max", "cwp"),
