@@ -162,8 +162,8 @@ def evaluate(
         follow from the env's seed): they come from torch's random stream reseeded to ``seed`` inside a fork that
         gives the caller's stream back unchanged, so the same model, env state and seed give the same returns
         whatever ran before. An env made here (from an id, or the dataset's), or the model's own env when given
-        none, is seeded with it too. None: torch's
-        stream as it stands, as SB3's ``predict`` draws, and an env made here unseeded
+        none, is seeded with it too. None: torch's stream as it stands, as SB3's ``predict`` draws, and an env made
+        here unseeded
     """
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be a whole number of episodes >= 1, got {n_episodes!r}")
