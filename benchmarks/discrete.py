@@ -32,6 +32,7 @@ import torch as th
 from benchmarks.report import check_budget
 from benchmarks.stats import compare, format_mean_se
 from sb3_crr import CRR
+from sb3_crr.cli import count_type
 from sb3_crr.datasets import load_dataset
 from sb3_crr.evaluation import SnapshotEvaluation, make_eval_env, seed_score
 from sb3_crr.presets import preset
@@ -133,10 +134,10 @@ def findings(rows: list[dict[str, str]]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=3000, help="gradient steps per run")
-    parser.add_argument("--episodes", type=int, default=5, help="evaluation episodes per snapshot")
+    parser.add_argument("--steps", type=count_type(5), default=3000, help="gradient steps per run (5 snapshots)")
+    parser.add_argument("--episodes", type=count_type(1), default=5, help="evaluation episodes per snapshot")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=count_type(1), default=1)
     parser.add_argument("--out", type=Path, default=RESULTS, help="folder of discrete.csv and discrete.md")
     args = parser.parse_args()
     th.set_num_threads(args.threads)

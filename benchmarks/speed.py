@@ -72,6 +72,7 @@ from stable_baselines3.common.logger import configure
 from benchmarks import reference_crr
 from sb3_crr import CRR, OfflineDataset, OfflineReplayBuffer
 from sb3_crr import precision as precision_support
+from sb3_crr.cli import count_type
 from sb3_crr.multirun import train_many
 
 HERE = Path(__file__).resolve().parent
@@ -539,26 +540,40 @@ def parse_options(argv: Sequence[str] | None = None) -> SpeedOptions:
     defaults = SpeedOptions()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=defaults.device, help="cpu or cuda")
-    parser.add_argument("--threads", type=int, default=defaults.threads, help="torch.set_num_threads (CPU)")
+    parser.add_argument("--threads", type=count_type(1), default=defaults.threads, help="torch.set_num_threads (CPU)")
     parser.add_argument(
-        "--batch-sizes", type=int, nargs="*", default=defaults.batch_sizes, help="feed-forward batches (none: skip)"
+        "--batch-sizes", type=count_type(1), nargs="*", default=defaults.batch_sizes, help="feed-forward batches (none: skip)"
     )
     parser.add_argument(
         "--recurrent-shapes",
+        type=_window_shape,
         nargs="*",
         default=defaults.recurrent_shapes,
         help="recurrent steps, B windows x L steps (none: skip)",
     )
-    parser.add_argument("--work", type=int, default=defaults.work, help="transitions per round: steps = max(3, work // batch)")
-    parser.add_argument("--rounds", type=int, default=defaults.rounds)
-    parser.add_argument("--warmup", type=int, default=defaults.warmup, help="steps per configuration before timing")
-    parser.add_argument("--runs", type=int, nargs="+", default=defaults.runs, help="K of the K-runs rows")
+    parser.add_argument(
+        "--work", type=count_type(1), default=defaults.work, help="transitions per round: steps = max(3, work // batch)"
+    )
+    parser.add_argument("--rounds", type=count_type(1), default=defaults.rounds)
+    parser.add_argument("--warmup", type=count_type(0), default=defaults.warmup, help="steps per configuration before timing")
+    parser.add_argument("--runs", type=count_type(1), nargs="+", default=defaults.runs, help="K of the K-runs rows")
     parser.add_argument("--clock", choices=["cpu", "wall"], default=defaults.clock, help="process CPU time or wall time (CPU)")
     parser.add_argument("--compile", action="store_true", help="also time sb3_crr with compile_step")
     parser.add_argument("--no-d3rlpy", action="store_true", help="skip d3rlpy (a benchmark-only dependency)")
     parser.add_argument("--out", type=Path, default=defaults.out)
     parser.add_argument("--append", action="store_true", help="append this run to --out instead of replacing it")
-    return SpeedOptions(**vars(parser.parse_args(argv)))
+    options = SpeedOptions(**vars(parser.parse_args(argv)))
+    if th.device(options.device).type == "cuda" and not th.cuda.is_available():
+        parser.error(f"--device {options.device}: this torch build sees no CUDA device ({th.__version__})")
+    return options
+
+
+def _window_shape(text: str) -> str:
+    """An argparse ``type``: ``BxL`` with B windows and L steps, both >= 1 (kept as the text the tables print)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(part.isdigit() and int(part) >= 1 for part in parts):
+        raise argparse.ArgumentTypeError(f"expected B x L as e.g. 128x40 (windows x steps, both >= 1), got {text!r}")
+    return text
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -15,6 +15,7 @@ import os
 
 import numpy as np
 
+from sb3_crr.cli import count_type
 from sb3_crr.tabular import EmpiricalMDP, TabularCRR, gridworld_mdp, mdp_gap, sample_dataset
 
 HEIGHT, WIDTH = 5, 5
@@ -68,10 +69,10 @@ def gap_curves(sizes: list[int], n_seeds: int) -> dict[str, np.ndarray]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
-    parser.add_argument("--n-transitions", type=int, default=2000)
-    parser.add_argument("--n-iterations", type=int, default=15)
+    parser.add_argument("--n-transitions", type=count_type(1), default=2000)
+    parser.add_argument("--n-iterations", type=count_type(1), default=15)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--n-seeds", type=int, default=10)
+    parser.add_argument("--n-seeds", type=count_type(1), default=10)
     args = parser.parse_args()
 
     import matplotlib

@@ -272,7 +272,7 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _count(least: int) -> Any:
+def count_type(least: int) -> Any:
     """An argparse ``type``: a whole number of at least ``least`` (a usage error names the option's minimum)."""
 
     def parse(text: str) -> int:
@@ -290,7 +290,7 @@ def _count(least: int) -> Any:
 def _add_threads(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads",
-        type=_count(0),
+        type=count_type(0),
         default=1,
         help="torch threads (0: torch's default). One is as fast as two for these small networks and does not "
         "collapse when other processes share the cores",
@@ -323,10 +323,12 @@ def _add_train(commands: Any) -> None:
     train.add_argument("--dataset", default=None, help="dataset path or Minari id (default: the embedded dataset)")
     train.add_argument("--mmap", action="store_true", help="memory-map the dataset file (larger than memory)")
     train.add_argument(
-        "--steps", type=_count(1), default=TRAIN_DEFAULTS["steps"], help="gradient steps in all (resumed ones too)"
+        "--steps", type=count_type(1), default=TRAIN_DEFAULTS["steps"], help="gradient steps in all (resumed ones too)"
     )
     train.add_argument("--resume", default=None, metavar="CHECKPOINT", help="go on from a saved model or checkpoint")
-    train.add_argument("--checkpoint-every", type=_count(0), default=0, metavar="N", help="save a checkpoint every N steps")
+    train.add_argument(
+        "--checkpoint-every", type=count_type(0), default=0, metavar="N", help="save a checkpoint every N steps"
+    )
     train.add_argument("--checkpoint-dir", default="checkpoints", help="where --checkpoint-every writes")
     train.add_argument(
         "--policy",
@@ -336,7 +338,7 @@ def _add_train(commands: Any) -> None:
     )
     train.add_argument("--filter", default=TRAIN_DEFAULTS["filter"], choices=["exp", "binary", "bc"])
     train.add_argument("--advantage", default=TRAIN_DEFAULTS["advantage"], choices=["mean", "max"])
-    train.add_argument("--batch-size", type=_count(1), default=TRAIN_DEFAULTS["batch_size"])
+    train.add_argument("--batch-size", type=count_type(1), default=TRAIN_DEFAULTS["batch_size"])
     train.add_argument("--learning-rate", type=float, default=TRAIN_DEFAULTS["learning_rate"])
     unset = (
         "default: the paper's [0, 100], or where it cannot hold them the values the rewards imply, "
@@ -366,7 +368,7 @@ def _add_train(commands: Any) -> None:
         help="a plain MLP critic, without LayerNorm and tanh after its first layer (default for Box actions: with "
         "them; Discrete actions' critic has no such option)",
     )
-    train.add_argument("--eval-episodes", type=_count(0), default=TRAIN_DEFAULTS["eval_episodes"])
+    train.add_argument("--eval-episodes", type=count_type(0), default=TRAIN_DEFAULTS["eval_episodes"])
     train.add_argument(
         "--seed",
         type=int,
@@ -411,10 +413,10 @@ def _add_evaluate(commands: Any) -> None:
         help="judge the model on this dataset (a path or id that load_dataset reads) without an env: the dataset "
         "metrics and Fitted Q Evaluation",
     )
-    evaluate.add_argument("--fqe-steps", type=_count(1), default=10_000, help="gradient steps of FQE (with --ope)")
-    evaluate.add_argument("--episodes", type=_count(1), default=10)
+    evaluate.add_argument("--fqe-steps", type=count_type(1), default=10_000, help="gradient steps of FQE (with --ope)")
+    evaluate.add_argument("--episodes", type=count_type(1), default=10)
     evaluate.add_argument("--mode", default=None, choices=list(ACTING_MODES), help="acting mode (default: the model's own)")
-    evaluate.add_argument("--n-envs", type=_count(1), default=1)
+    evaluate.add_argument("--n-envs", type=count_type(1), default=1)
     evaluate.add_argument("--subprocess", action="store_true", help="one process per env")
     evaluate.add_argument(
         "--seed", type=int, default=0, help="seed of the evaluation envs and of the policy's random draws while acting"
