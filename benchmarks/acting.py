@@ -50,7 +50,7 @@ def parse_model_name(path: pathlib.Path) -> tuple[str, str, int]:
         ``--save-models`` name them), the task one of ``paper_tables.TASKS`` (whose names may hold dashes)
     """
     match = _NAME.match(path.name)
-    tasks = sorted(paper_tables.TASKS, key=len, reverse=True)  # the longest first: rodent-run-gaps before run-gaps
+    tasks = sorted(paper_tables.TASKS, key=len, reverse=True)  # the longest first: rodent-run-gaps-lstm before rodent-run-gaps
     task = next((task for task in tasks if match and match["head"].endswith(f"-{task}")), None) if match else None
     if match is None or task is None:
         raise ValueError(

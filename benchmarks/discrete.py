@@ -144,7 +144,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "discrete.csv"
     budget = dict(steps=args.steps, episodes=args.episodes)
-    check_budget(args.out / "discrete_budget.json", budget, csv_path, dict(steps=3000, episodes=5))  # (committed rows)
+    check_budget(args.out / "discrete_budget.json", budget, csv_path)
     rows = read_rows(csv_path)
     done = {(row["column"], int(row["seed"])) for row in rows}
     for seed in args.seeds:
@@ -180,7 +180,7 @@ Written by `{command}` (see `benchmarks/discrete.py` for the dataset's command a
 
 {table(rows)}
 
-Comparisons (a difference beyond 2 SE is "better" / "worse", else "within noise"):
+Comparisons (a difference beyond 2 SE is "better" / "worse", else "within noise"; "no SE" without a standard error):
 
 {findings(rows)}
 

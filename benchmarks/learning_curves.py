@@ -58,7 +58,10 @@ AGENTS: dict[str, tuple[str, dict[str, Any], tuple[str, ...]]] = {
 
 
 def step_label(step: int) -> str:
-    """A budget's label: ``5k`` for 5000 steps, ``0.2k`` for 200 (a snapshot of a short run)."""
+    """
+    :param step: gradient steps
+    :return: the budget's label: ``5k`` for 5000 steps, ``0.2k`` for 200 (a snapshot of a short run)
+    """
     return f"{step / 1000:g}k"
 
 

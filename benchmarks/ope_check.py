@@ -35,7 +35,6 @@ MAIN = preset("main")  # the main command's recipe: its batch and learning rate
 #: The flags that set a row's budget, recorded beside the rows: a rerun with others would mix budgets in one table.
 BUDGET = ("steps", "fqe_steps", "episodes", "validation_fraction")
 BUDGET_FILE = "ope_check_budget.json"
-COMMITTED_BUDGET = dict(steps=5000, fqe_steps=10_000, episodes=10, validation_fraction=0.2)  # rows before the record
 
 
 def discounted_returns(model: CRR, seed: int, episodes: int, gamma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +86,8 @@ def report(rows: list[dict[str, str]], args: argparse.Namespace) -> str:
         "# Offline evaluation against the env: FQE and the dataset metrics on held-out episodes",
         "",
         f"Command: `python -m benchmarks.ope_check --steps {args.steps} --fqe-steps {args.fqe_steps} --seeds "
-        f"{' '.join(map(str, args.seeds))} --episodes {args.episodes} --validation-fraction {args.validation_fraction}`",
+        f"{' '.join(map(str, sorted({int(row['seed']) for row in rows})))} --episodes {args.episodes} "
+        f"--validation-fraction {args.validation_fraction}`",
         f"Each seed splits the embedded cartpole-swingup dataset (45 episodes) by episode ({args.validation_fraction} held "
         f"out), trains each agent {args.steps} gradient steps on the rest (batch 256, learning rate 3e-4, 256x256), fits "
         f"FQE ({args.fqe_steps} steps, scalar critic, defaults) on the held-out episodes only, and rolls the policy out "
@@ -135,7 +135,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "ope_check.csv"
     rows = list(csv.DictReader(path.open())) if path.exists() else []
-    check_budget(args.out / BUDGET_FILE, {key: getattr(args, key) for key in BUDGET}, path, COMMITTED_BUDGET)
+    check_budget(args.out / BUDGET_FILE, {key: getattr(args, key) for key in BUDGET}, path)
     for seed in args.seeds:
         for agent in AGENTS:
             if any(row["agent"] == agent and int(row["seed"]) == seed for row in rows):

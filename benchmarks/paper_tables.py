@@ -119,6 +119,9 @@ class Protocol:
                 f"--scored-at {list(self.snapshot_steps)}: none is reached in --steps {self.total_steps}; this run "
                 "would score nothing (pass --scored-at within --steps, or more --steps)"
             )
+        beyond = [step for step in self.snapshot_steps if step > self.total_steps]
+        if beyond:
+            print(f"--scored-at {beyond}: beyond --steps {self.total_steps}, not scored in this run", file=sys.stderr)
 
 
 def protocol_from_args(args: argparse.Namespace) -> Protocol:
@@ -220,12 +223,18 @@ def parse_task(spec: str) -> tuple[str, str, str]:
     return (spec, *TASKS[spec])
 
 
-def named_grid(build: Callable[[], list[RunSpec]]) -> list[RunSpec]:
-    """:return: the grid ``build`` makes; an unknown task, preset, factor, agent or mode is one line (SystemExit)"""
+def named_grid(build: Callable[[], Any]) -> Any:
+    """
+    :param build: makes the grid (or its tasks) from names on the command line
+    :return: what ``build`` makes; an unknown task, preset, factor or agent is one line (SystemExit)
+    """
     try:
         return build()
-    except KeyError as error:  # the lookups of names raise KeyError with the known names in the message
-        raise SystemExit(str(error.args[0]) if error.args else repr(error)) from None
+    except KeyError as error:
+        message = error.args[0] if error.args else None
+        if isinstance(message, str) and message.startswith("unknown "):  # a name lookup's, naming the known ones
+            raise SystemExit(message) from None
+        raise  # any other KeyError is a bug: its traceback is kept
 
 
 def make_grid(
@@ -539,10 +548,9 @@ def _pending(runs: Sequence[RunSpec], csv_path: pathlib.Path, log: Any) -> list[
                 )
     skipped = [spec for spec in todo if not _dataset_available(spec.dataset)]
     for spec in skipped:
-        log(
-            f"skip {spec.label}: dataset {spec.dataset} is not there yet (benchmarks/data/README.md gives the command "
-            "that makes it)"
-        )
+        ours = pathlib.Path(spec.dataset).parent == HERE / "data"  # a benchmark dataset (not a task given by hand)
+        hint = " (benchmarks/data/README.md gives the command that makes it)" if ours else ""
+        log(f"skip {spec.label}: dataset {spec.dataset} is not there yet{hint}")
     if importlib.util.find_spec("d3rlpy") is None:
         without = [spec for spec in todo if spec.run in d3rlpy_baselines.D3RLPY_ALGOS and spec not in skipped]
         if without:
@@ -728,6 +736,8 @@ def report_rows(out: pathlib.Path, write: Callable[[], Any]) -> int:
     """
     Write the report of the rows in ``out`` (``write``), or say that there are none yet.
 
+    :param out: the grid's folder
+    :param write: writes the report of ``out/results.csv``
     :return: the exit status: 0, or 1 when ``out`` holds no ``results.csv``
     """
     if not (out / "results.csv").is_file():

@@ -65,23 +65,23 @@ def write_generated(path: pathlib.Path, text: str) -> None:
     path.write_text(text.rstrip("\n") + "\n\n" + kept if kept else text)
 
 
-def check_budget(record: pathlib.Path, budget: dict[str, Any], rows: pathlib.Path, defaults: dict[str, Any]) -> None:
+def check_budget(record: pathlib.Path, budget: dict[str, Any], rows: pathlib.Path) -> None:
     """
     Record the budget of the rows in ``rows``, or refuse a run of another one: rows of two budgets would be read as
     one table.
 
-    :param record: the JSON file beside the rows that holds their budget (written by the first run)
+    :param record: the JSON file beside the rows that holds their budget (written by the run that starts them)
     :param budget: this run's flags that set a row's budget
-    :param rows: the rows' CSV
-    :param defaults: the budget of rows written before their budget was recorded (``rows`` there, ``record`` not)
+    :param rows: the rows' CSV (without it, any budget starts the folder; rows without a record are taken as they are)
     :raise SystemExit: the rows were made with another budget (one line, naming both and the fix)
     """
-    recorded = json.loads(record.read_text()) if record.exists() else (defaults if rows.exists() else None)
+    recorded = json.loads(record.read_text()) if rows.exists() and record.exists() else None
     if recorded is not None and recorded != budget:
-        changed = [key for key in budget if recorded.get(key) != budget[key]]
-        differ = ", ".join(f"{key} {recorded.get(key)} (this run: {budget[key]})" for key in changed)
+        changed = [key for key in sorted(set(recorded) | set(budget)) if recorded.get(key) != budget.get(key)]
+        differ = ", ".join(f"{key} {recorded.get(key)} (this run: {budget.get(key)})" for key in changed)
         raise SystemExit(f"{rows}: its rows were made with {differ}; pass --out to another folder for this budget.")
-    record.write_text(json.dumps(budget, indent=1) + "\n")
+    if recorded is None:
+        record.write_text(json.dumps(budget, indent=1) + "\n")
 
 
 def _ordered(names: Sequence[str], order: Sequence[str]) -> list[str]:

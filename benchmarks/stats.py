@@ -47,8 +47,8 @@ def compare(a: Sequence[float], b: Sequence[float], paired: bool = False) -> tup
     :param a: seed scores of the first column (in seed order when paired)
     :param b: seed scores of the second column
     :param paired: compare seed by seed
-    :return: ``(difference, standard error, verdict)``, the verdict ``"better"`` / ``"worse"`` beyond 2 SE, else
-        ``"within noise"``
+    :return: ``(difference, standard error, verdict)``, the verdict ``"better"`` / ``"worse"`` beyond 2 SE,
+        ``NO_SE`` without a standard error (a side of one seed), else ``"within noise"``
     """
     a_arr, b_arr = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     diff = float(a_arr.mean() - b_arr.mean())

@@ -272,8 +272,11 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
-def count_type(least: int) -> Any:
-    """An argparse ``type``: a whole number of at least ``least`` (a usage error names the option's minimum)."""
+def count_type(least: int) -> Callable[[str], int]:
+    """
+    :param least: the smallest value the option takes
+    :return: an argparse ``type``: a whole number of at least ``least`` (a usage error names the option's minimum)
+    """
 
     def parse(text: str) -> int:
         try:

@@ -83,13 +83,19 @@ _ALGORITHM_ACTING_KEYWORDS = ("acting_mode", "cwp_beta", "n_action_samples")
 
 
 def _check_compile_step(compile_step: Any) -> None:
-    """:raise ValueError: ``compile_step`` is neither a bool nor a ``torch.compile`` mode"""
+    """
+    :param compile_step: the setting
+    :raise ValueError: it is neither a bool nor a ``torch.compile`` mode
+    """
     if not isinstance(compile_step, bool) and compile_step not in _COMPILE_MODES:
         raise ValueError(f"compile_step must be True, False or a torch.compile mode {_COMPILE_MODES}, got {compile_step!r}")
 
 
 def _check_recurrent_n_step(n_step: int) -> None:
-    """:raise ValueError: an n-step TD target other than one step for a recurrent policy"""
+    """
+    :param n_step: a recurrent policy's TD steps
+    :raise ValueError: other than one step
+    """
     if n_step != 1:
         raise ValueError(
             f"n_step={n_step}: the n-step TD target is built for transitions; a recurrent policy trains with "
@@ -398,11 +404,9 @@ class CRR(OfflineAlgorithm):
         check_positive("cwp_beta", self.cwp_beta)
         for name in ("n_action_samples", "n_target_samples", "k_step", "n_step"):
             setattr(self, name, check_count(name, getattr(self, name)))
-        compile_step = getattr(self, "compile_step", False)  # (a file saved before the keyword existed has none)
-        _check_compile_step(compile_step)
-        if getattr(self, "sequence_length", None) is not None:  # recurrent
+        _check_compile_step(getattr(self, "compile_step", False))  # (a file saved before the keyword existed has none)
+        if getattr(self, "sequence_length", None) is not None:  # recurrent (its windows: the base's check)
             _check_recurrent_n_step(self.n_step)
-            sequence_settings(True, self.sequence_length, self.burn_in, self.sequence_period, compile_step)
 
     @property
     def actor(self) -> MixtureActor | CategoricalActor:

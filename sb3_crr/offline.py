@@ -267,8 +267,11 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if self.on_nonfinite not in NONFINITE_ACTIONS:
             raise ValueError(f"on_nonfinite must be one of {NONFINITE_ACTIONS}, got {self.on_nonfinite!r}")
         if getattr(self, "sequence_length", None) is not None:  # a recurrent policy's windows (CRR's, ABM's)
-            given = (getattr(self, name) for name in ("sequence_length", "burn_in", "sequence_period"))
-            for name, value in zip(("sequence_length", "burn_in", "sequence_period"), sequence_settings(True, *given)):
+            names = ("sequence_length", "burn_in", "sequence_period")
+            compile_step = getattr(self, "compile_step", False)  # (CRR's; a file saved before it existed has none)
+            length, burn_in, period = (getattr(self, name) for name in names)
+            windows = sequence_settings(True, length, burn_in, period, compile_step)
+            for name, value in zip(names, windows, strict=True):
                 setattr(self, name, value)
 
     def _setup_model(self) -> None:

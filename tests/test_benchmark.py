@@ -405,3 +405,17 @@ def test_the_guard_overhead_benchmark_runs_and_writes_its_table(tmp_path, monkey
     guard_overhead.main()
     text = out.read_text()
     assert "| raise (default) |" in text and "% of the step" in text
+
+
+def test_a_budget_record_refuses_rows_of_another_budget_and_a_folder_without_rows_takes_any(tmp_path) -> None:
+    from benchmarks.report import check_budget
+
+    record, rows = tmp_path / "budget.json", tmp_path / "rows.csv"
+    check_budget(record, dict(steps=50_000), rows)  # no rows yet (an interrupted run of a typo)
+    check_budget(record, dict(steps=5000), rows)  # the corrected run starts the folder
+    rows.write_text("agent,seed\n")
+    check_budget(record, dict(steps=5000), rows)  # a rerun of the same budget
+    with pytest.raises(SystemExit, match=r"rows.csv: its rows were made with steps 5000 \(this run: 40\)"):
+        check_budget(record, dict(steps=40), rows)
+    with pytest.raises(SystemExit, match=r"episodes None \(this run: 3\)"):
+        check_budget(record, dict(steps=5000, episodes=3), rows)

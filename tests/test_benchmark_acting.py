@@ -21,9 +21,10 @@ def test_saved_model_names_give_run_task_and_seed() -> None:
     )  # task names may hold more dashes
 
 
-def test_a_models_folder_without_models_is_a_one_line_error(tmp_path) -> None:
+def test_a_models_folder_without_models_is_a_one_line_error(tmp_path, capsys) -> None:
     with pytest.raises(SystemExit):
         acting.main(["run", "--models", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert "no saved models (*.zip) there" in capsys.readouterr().err
 
 
 def test_cwp_chooses_uniformly_at_a_high_temperature_and_greedily_at_a_low_one(env, dataset) -> None:
