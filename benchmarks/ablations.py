@@ -277,17 +277,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     rep = sub.add_parser("report", help="write table.md from results.csv")
     rep.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
+    failed = False
     if args.command == "run":
         scored_at = tuple(args.scored_at or ())
         protocol = paper_tables.Protocol(
             args.steps, args.snapshot_interval, args.n_episodes, 256, args.n_eval_envs, scored_at, args.save_models
         )
-        tasks = paper_tables.named_grid(lambda: [paper_tables.parse_task(task) for task in args.tasks])
-        runs = paper_tables.named_grid(lambda: make_runs(args.factors, tasks, args.seeds, protocol, args.modes))
+
+        def grid() -> list[paper_tables.RunSpec]:  # an unknown task or factor is one line (named_grid)
+            tasks = [paper_tables.parse_task(task) for task in args.tasks]
+            return make_runs(args.factors, tasks, args.seeds, protocol, args.modes)
+
+        runs = paper_tables.named_grid(grid)
         outcomes = paper_tables.run_grid(runs, args.out / "results.csv", args.backend, num_cpus=args.num_cpus)
-        status = paper_tables.report_rows(args.out, lambda: print(write_report(args.out)))
-        return max(status, 1 if any(outcome["error"] for outcome in outcomes) else 0)
-    return paper_tables.report_rows(args.out, lambda: print(write_report(args.out)))
+        failed = any(outcome["error"] for outcome in outcomes)
+    status = paper_tables.report_rows(args.out, lambda: print(write_report(args.out)))
+    return max(status, int(failed))
 
 
 if __name__ == "__main__":

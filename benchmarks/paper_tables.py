@@ -712,7 +712,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from benchmarks import report
+
     args = build_parser().parse_args(argv)
+    failed: list[str] = []
     if args.command == "run":
         protocol = protocol_from_args(args)
         grid = named_grid(lambda: make_grid(args.presets, [parse_task(task) for task in args.tasks], args.seeds, protocol))
@@ -721,15 +724,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if failed:
             print(f"{len(failed)} runs failed: {failed}")
         if args.no_report:
-            return 1 if failed else 0
-        return max(report_rows(args.out, lambda: _write_report(args.out)), 1 if failed else 0)
-    return report_rows(args.out, lambda: _write_report(args.out))
-
-
-def _write_report(out: pathlib.Path) -> None:
-    from benchmarks import report
-
-    report.write_report(out)
+            return int(bool(failed))
+    return max(report_rows(args.out, lambda: report.write_report(args.out)), int(bool(failed)))
 
 
 def report_rows(out: pathlib.Path, write: Callable[[], Any]) -> int:

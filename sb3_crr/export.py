@@ -60,12 +60,11 @@ class ExportablePolicy(nn.Module):
             )
         policy.check_mode(mode)  # a mode of this policy's (a baseline's policy has fewer than CRR's)
         self.policy = copy.deepcopy(policy).cpu()
-        self.policy.set_training_mode(False)
         for layer in self.policy.modules():  # in-place ReLUs save training memory; a traced graph run with autograd
             if isinstance(layer, nn.ReLU):  # on (TorchScript's interpreter) can refuse them: export the plain form
                 layer.inplace = False
         self.mode = mode
-        self.eval()  # the wrapper too: tracers and exporters warn about a module left in training mode
+        self.eval()  # the copy's networks and the wrapper: tracers and exporters warn about a module left training
         space = policy.observation_space
         self.keys = list(space.spaces) if isinstance(space, spaces.Dict) else None
 
